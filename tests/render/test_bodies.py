@@ -103,3 +103,38 @@ def test_body_table(tmp_path: Path) -> None:
     cfg.write_text("[bodies]\nbob = 3\n")
     with pytest.raises(ConfigError, match="map names"):
         load_body_table([], cfg)
+
+
+def test_same_skeleton_builds_one_mannequin() -> None:
+    """Subjects sharing a skeleton share one build; another skeleton gets its own."""
+    from livemocap.render.bodies import mannequin_provider
+
+    provider = mannequin_provider("low")
+    memo = provider.memo  # type: ignore[attr-defined]
+    sk = walk_clip(duration=1.0).skeleton
+    bodies = [provider(f"s{i}", sk) for i in range(4)]
+    assert all(b is bodies[0] for b in bodies)
+    assert (memo.builds, memo.hits) == (1, 3)
+    longer = type(sk)(sk.names, sk.parents, sk.offsets * 1.1, sk.end_site, sk.channels, sk.units)
+    other = provider("s0", longer)
+    assert other is not bodies[0] and memo.builds == 2
+    # The mesh really follows the skeleton it was built for.
+    assert np.ptp(other.mesh.vertices[:, 1]) > 1.05 * np.ptp(bodies[0].mesh.vertices[:, 1])
+
+
+def test_obj_body_is_read_once_until_the_file_changes(tmp_path: Path) -> None:
+    sk = walk_clip(duration=1.0).skeleton
+    path = _tubes_obj(tmp_path / "body.obj", grouped=True)
+    provider = obj_provider({"a": path, "b": path})
+    memo = provider.memo  # type: ignore[attr-defined]
+    a, b = provider("a", sk), provider("b", sk)
+    assert a is b and memo.builds == 1
+    # Rewrite the file with fewer vertices (uncut tubes have the same count, so drop a face):
+    # a new size and time make the next request read it again.
+    time.sleep(0.01)
+    text = path.read_text().splitlines()
+    last_face = max(i for i, line in enumerate(text) if line.startswith("f "))
+    path.write_text("\n".join(text[:last_face] + text[last_face + 1 :]) + "\n")
+    c = provider("a", sk)
+    assert c is not a and memo.builds == 2
+    assert c.mesh.faces.shape[0] == a.mesh.faces.shape[0] - 1

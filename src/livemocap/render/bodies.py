@@ -10,7 +10,9 @@ draws the skeleton overlay until the body is ready.
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable, Mapping, Sequence
+import threading
+from collections import OrderedDict
+from collections.abc import Callable, Hashable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -26,6 +28,7 @@ __all__ = [
     "MANNEQUIN_DETAIL",
     "Body",
     "BodyLibrary",
+    "BodyMemo",
     "BodyProvider",
     "GpuBodyData",
     "load_body_table",
@@ -66,18 +69,62 @@ BodyProvider = Callable[[str, Skeleton], Body | None]
 MANNEQUIN_DETAIL = {"high": (16, 0.03), "low": (10, 0.05)}
 
 
+class BodyMemo:
+    """The last few bodies a provider built, by what they were built from.
+
+    Bodies are immutable, so subjects with the same skeleton (eight replays of one file, a
+    restarted renderer meeting them all at once) share one build: the mannequin takes tens of
+    milliseconds per skeleton, bone-heat weights for an OBJ seconds. Thread-safe (bodies are
+    built on the renderer's worker thread); least recently used entries go first.
+
+    Args:
+        size: most bodies kept.
+    """
+
+    def __init__(self, size: int = 16) -> None:
+        self.size = size
+        self.hits = 0
+        self.builds = 0
+        self._lock = threading.Lock()
+        self._bodies: OrderedDict[Hashable, Body] = OrderedDict()
+
+    def get(self, key: Hashable, build: Callable[[], Body]) -> Body:
+        """The body stored under ``key``, built with ``build()`` (and stored) if there is none.
+
+        ``build`` runs under the lock, so two requests for one key never build twice.
+        """
+        with self._lock:
+            body = self._bodies.get(key)
+            if body is not None:
+                self._bodies.move_to_end(key)
+                self.hits += 1
+                return body
+            body = build()
+            self.builds += 1
+            self._bodies[key] = body
+            while len(self._bodies) > self.size:
+                self._bodies.popitem(last=False)
+            return body
+
+
 def mannequin_provider(detail: str = "high") -> BodyProvider:
     """A provider of the stitched mannequin generated for any skeleton
     (:func:`livemocap.skinning.mannequin.build_mannequin`) at a detail level of
     :data:`MANNEQUIN_DETAIL`."""
     rings, spacing = MANNEQUIN_DETAIL[detail]
+    memo = BodyMemo()
 
-    def mannequin(subject: str, skeleton: Skeleton) -> Body | None:
+    def build(skeleton: Skeleton) -> Body:
         from livemocap.skinning.mannequin import build_mannequin
 
         m = build_mannequin(skeleton, ring_segments=rings, ring_spacing=spacing)
         return Body(m.mesh, m.binding, "mannequin", closed=True)
 
+    def mannequin(subject: str, skeleton: Skeleton) -> Body | None:
+        # The mannequin depends on the skeleton alone, whatever the subject is called.
+        return memo.get(skeleton.content_id(), lambda: build(skeleton))
+
+    mannequin.memo = memo  # type: ignore[attr-defined]
     return mannequin
 
 
@@ -97,14 +144,12 @@ def obj_provider(files: Mapping[str, str | Path]) -> BodyProvider:
     asked instead.
     """
     table = {name: Path(path) for name, path in files.items()}
+    memo = BodyMemo()
 
-    def user_obj(subject: str, skeleton: Skeleton) -> Body | None:
+    def build(path: Path, skeleton: Skeleton) -> Body:
         from livemocap.formats.obj import read_obj
         from livemocap.skinning.weights import bone_heat_weights, weights_from_groups
 
-        path = table.get(subject) or table.get(skeleton.content_id())
-        if path is None:
-            return None
         mesh = read_obj(path)
         names = {n.lower() for n in skeleton.names}
         if any(g.lower() in names for g in mesh.groups):
@@ -113,6 +158,19 @@ def obj_provider(files: Mapping[str, str | Path]) -> BodyProvider:
             binding = bone_heat_weights(mesh, skeleton)
         return Body(mesh, binding, path.name)
 
+    def user_obj(subject: str, skeleton: Skeleton) -> Body | None:
+        path = table.get(subject) or table.get(skeleton.content_id())
+        if path is None:
+            return None
+        try:
+            st = path.stat()
+        except OSError:
+            return build(path, skeleton)  # read_obj says what is wrong with the path
+        # An edited file (new size or time) is read again; the same file and skeleton are not.
+        key = (str(path.resolve()), st.st_mtime_ns, st.st_size, skeleton.content_id())
+        return memo.get(key, lambda: build(path, skeleton))
+
+    user_obj.memo = memo  # type: ignore[attr-defined]
     return user_obj
 
 
