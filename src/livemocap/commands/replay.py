@@ -93,7 +93,13 @@ def run(args: argparse.Namespace) -> int:
     from livemocap.bus.endpoints import DEFAULT_PRODUCER_ENDPOINT
     from livemocap.bus.publisher import Publisher
     from livemocap.errors import LivemocapError
-    from livemocap.sources.replay import Replayer, ReplayOptions, load_stream, subject_name
+    from livemocap.sources.replay import (
+        Replayer,
+        ReplayOptions,
+        Stream,
+        load_stream,
+        subject_name,
+    )
 
     opts = ReplayOptions(
         speed=args.speed,
@@ -120,10 +126,17 @@ def run(args: argparse.Namespace) -> int:
 
         streams.append(demo_stream(opts))
     failed = 0
+    # A file given several times (one per subject) is read and prepared once: a restarted
+    # replay of eight copies then starts in the time of one.
+    loaded: dict[Path, Stream] = {}
     for i, path in enumerate(args.files):
         subject = args.subject[i] if i < len(args.subject) else subject_name(path)
         try:
-            streams.append(load_stream(path, subject, opts))
+            key = path.resolve()
+            twin = loaded[key].renamed(subject) if key in loaded else None
+            stream = twin if twin is not None else load_stream(path, subject, opts)
+            loaded.setdefault(key, stream)
+            streams.append(stream)
         except LivemocapError as exc:
             if args.strict:
                 raise

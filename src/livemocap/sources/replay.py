@@ -12,6 +12,7 @@ running.
 
 from __future__ import annotations
 
+import copy
 import logging
 import threading
 import time
@@ -121,6 +122,18 @@ class Stream:
     def describe(self) -> str:
         """One line: subject, file, what and how fast."""
         raise NotImplementedError
+
+    def renamed(self, subject: str) -> Stream | None:
+        """The same file played under another subject name, or None if this kind cannot be.
+
+        The copy shares the read-only frame arrays (so a file replayed as several subjects is
+        read and prepared once) and has its own schedule and counters.
+        """
+        twin = copy.copy(self)
+        twin.subject = subject
+        twin.schedule = copy.copy(self.schedule)
+        twin.stats = StreamStats()
+        return twin
 
     @property
     def frame_time(self) -> float:
@@ -247,6 +260,15 @@ class SolvedStream(Stream):
     def describe(self) -> str:
         return f"{self.markers.describe()}; solved to {self.body.clip.skeleton.n_joints} nodes"
 
+    def renamed(self, subject: str) -> Stream | None:
+        markers = self.markers.renamed(subject)
+        body = self.body.renamed(subject)
+        assert isinstance(markers, MarkerStream) and isinstance(body, SkeletonStream)
+        # One schedule and one set of counters for both halves, as in __init__.
+        body.schedule = markers.schedule
+        body.stats = markers.stats
+        return SolvedStream(markers, body)
+
 
 class SessionStream(Stream):
     """Every subject of a recorded session log, re-published with the original timing.
@@ -273,6 +295,10 @@ class SessionStream(Stream):
                 self._markersets.setdefault(m.subject, m)
         self._seq: dict[str, int] = {}
         self.subjects = sorted({m.subject for _, m in messages})
+
+    def renamed(self, subject: str) -> Stream | None:
+        # A session publishes the subjects it recorded, under their own names.
+        return None
 
     def announce(self, pub: Publisher) -> None:
         for m in self._skeletons.values():
