@@ -42,6 +42,12 @@ if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
   touch "$stamp"
 fi
 
+# An editable install leaves our own modules uncompiled, and with PYTHONDONTWRITEBYTECODE set
+# every process would compile them again at start (a few tenths of a second per process, which
+# the tests and a restarted daemon process pay each time). Compile them once; Python reuses the
+# cache until a source file changes.
+.venv/bin/python -m compileall -q src >/dev/null
+
 if [ "$job" = demo ]; then
   exec .venv/bin/livemocap demo "$@"
 fi

@@ -41,7 +41,17 @@ def _clean(obj: Any) -> Any:
     return obj
 
 
+def _compile_sources() -> None:
+    """Byte-compile src/ once, as an installed package is: restarts then measure the process
+    starting, not Python compiling our modules again (PYTHONDONTWRITEBYTECODE stops the cache
+    being written as a side effect of importing)."""
+    import compileall
+
+    compileall.compile_dir(ROOT / "src", quiet=1)
+
+
 def main() -> int:
+    _compile_sources()
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("study", choices=["soak", "faults", "garbage", "slow", "all"])
     ap.add_argument("--quick", action="store_true", help="small sizes: a few minutes in all")
