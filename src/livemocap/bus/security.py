@@ -17,7 +17,6 @@ secret key files are created 0600 and refused when group or others may read them
 
 from __future__ import annotations
 
-import datetime
 import ipaddress
 import logging
 import os
@@ -28,8 +27,7 @@ from pathlib import Path
 from typing import Any
 
 import zmq
-import zmq.auth
-from zmq.auth.thread import ThreadAuthenticator
+import zmq.auth.certs
 from zmq.utils import z85
 
 from livemocap.errors import SecurityError
@@ -221,6 +219,8 @@ def generate_keypair(directory: Path, name: str, *, overwrite: bool = False) -> 
     directory = Path(directory)
     pub_path = directory / f"{name}.key"
     sec_path = directory / f"{name}.key_secret"
+    import datetime
+
     now = datetime.datetime.now().isoformat(timespec="seconds")
     try:
         directory.mkdir(mode=0o700, parents=True, exist_ok=True)
@@ -264,7 +264,7 @@ def load_secret_key(path: Path) -> tuple[bytes, bytes]:
             f"(mode {stat.S_IMODE(st.st_mode):04o}); run: chmod 600 {path}"
         )
     try:
-        public, secret = zmq.auth.load_certificate(path)
+        public, secret = zmq.auth.certs.load_certificate(path)
     except (OSError, ValueError) as exc:
         raise SecurityError(f"{path}: not a CURVE key file: {exc}") from None
     return _z85_key(public, path, "public key"), _z85_key(secret, path, "secret key")
@@ -278,7 +278,7 @@ def load_public_key(path: Path) -> bytes:
     """
     path = Path(path)
     try:
-        public, _ = zmq.auth.load_certificate(path)
+        public, _ = zmq.auth.certs.load_certificate(path)
     except (OSError, ValueError) as exc:
         raise SecurityError(f"{path}: cannot read public key: {exc}") from None
     return _z85_key(public, path, "public key")
@@ -333,6 +333,10 @@ class CurveAuthenticator:
     """
 
     def __init__(self, context: zmq.Context[Any], authorized_keys: Path) -> None:
+        # Imported here: zmq.auth.thread pulls in asyncio, a tenth of a second at every start
+        # of every process, though only a CURVE server needs it.
+        from zmq.auth.thread import ThreadAuthenticator
+
         self._check = _KeyCheck(load_authorized_keys(authorized_keys))
         self._auth = ThreadAuthenticator(context, log=logging.getLogger(__name__ + ".zap"))
         self._auth.start()
