@@ -137,3 +137,45 @@ def test_killed_recorder_file_is_readable_and_replays(shared_data: Path, tmp_pat
     gaps = np.diff([f.capture_ns for f in frames]) / 1e9
     assert abs(float(np.median(gaps)) - 1 / 120) < 2e-4
     assert got.skeletons["t"].skeleton.n_joints == bvh.read_bvh(src).skeleton.n_joints
+
+
+def test_backlog_is_written_in_bounded_batches(tmp_path: Path) -> None:
+    """A recorder that fell behind writes its backlog in batches of at most BATCH_MESSAGES,
+    so one stall does not leave the heap holding every decoded message at once."""
+    from livemocap.daemon.record import BATCH_MESSAGES, Recorder
+
+    out = tmp_path / "backlog.lmrec"
+    clip = walk_clip(duration=0.5, fps=60)
+    n = 3 * BATCH_MESSAGES + 17
+    with broker(tmp_path) as bus:
+        rec = Recorder(out, bus.backend)
+        sizes: list[int] = []
+        write = rec._writer.write_batch
+
+        def spy(records: list[tuple[int, int, bytes]]) -> None:
+            if records:
+                sizes.append(len(records))
+            write(records)
+
+        rec._writer.write_batch = spy  # type: ignore[method-assign]
+        try:
+            with Publisher(bus.frontend) as pub:
+                assert pub.wait_ready(5)
+                pub.publish_skeleton("w", clip.skeleton, rate=60)
+                deadline = time.monotonic() + 5
+                while rec.stats.messages < 2 and time.monotonic() < deadline:
+                    rec.poll(0.05)  # the hello and the skeleton: the recorder is subscribed
+                # The recorder is not polled while the backlog builds up.
+                for k in range(n):
+                    pub.publish_frame("w", clip.rotations[k % 30], clip.translations[k % 30, 0])
+                time.sleep(1.0)
+                sizes.clear()
+                got = 0
+                deadline = time.monotonic() + 10
+                while got < n and time.monotonic() < deadline:
+                    got += rec.poll(0.05)
+        finally:
+            rec.close()
+    assert got == n
+    assert max(sizes) <= BATCH_MESSAGES and len(sizes) >= 4
+    assert session_clip(read_session(out), "w").n_frames == n

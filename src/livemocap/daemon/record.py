@@ -38,6 +38,10 @@ class RecorderStats:
     bytes: int = 0
 
 
+#: Most messages read from the bus per write.
+BATCH_MESSAGES = 512
+
+
 class Recorder:
     """Records bus traffic to a session log.
 
@@ -78,7 +82,9 @@ class Recorder:
         """Drain what arrived (waiting up to ``timeout``) into the log; returns messages written."""
         batch: list[tuple[int, int, bytes]] = []
         now = time.time_ns()
-        for ev in self._sub.poll(timeout=timeout):
+        # A bounded batch: after a stall the backlog goes out in several writes instead of one
+        # list of every decoded message, which would raise the heap's high-water mark for good.
+        for ev in self._sub.poll(timeout=timeout, max_messages=BATCH_MESSAGES):
             if isinstance(ev, Received):
                 batch.append((RECORD_MESSAGE, now, ev.raw))
             elif isinstance(ev, Gap):
