@@ -283,6 +283,7 @@ def fit_template_free(
     visible_all = np.all(np.isfinite(pos), axis=-1)
     ref = int(np.argmax(visible_all.sum(axis=1)))
     segments, left = _grow(pos, root, ref, dev, rigid, noise, joint_max)
+    _refit_joints(segments, pos, ref, dev, 2.0 * rigid, noise)
     for m in left:
         warnings.append(f"marker {labels[m]!r} left out: it fits no joint of the segments found")
 
@@ -383,6 +384,67 @@ def _grow(
         )
         unassigned = [m for m in unassigned if m not in members]
     return segments, unassigned
+
+
+def axis_markers(
+    segments: Sequence[_Segment], seg: int, child: int, dev: FloatArray, tol: float
+) -> list[int]:
+    """Markers of segment ``seg`` that lie on the axis of its joint with segment ``child``.
+
+    A marker stays rigid with both segments of a hinge only if it sits on the hinge's axis (the
+    knee marker on the lateral epicondyle, the ankle marker on the malleolus): its distance to
+    every marker of the child varies by at most ``tol`` (standard deviation over frames).
+    """
+    return [
+        m for m in segments[seg].markers if all(dev[m, c] <= tol for c in segments[child].markers)
+    ]
+
+
+def _refit_joints(
+    segments: list[_Segment], pos: FloatArray, ref: int, dev: FloatArray, tol: float, noise: float
+) -> None:
+    """Refit every joint, parents first, once the tree is known.
+
+    * A segment carrying the axis marker of its own distal joint (see :func:`axis_markers`)
+      fits its proximal joint from that marker alone: it is the segment's marker furthest from
+      the joint (the longest arc for the same rotation) and sits over bone at a joint line,
+      where skin slides least, while mid-segment markers (a thigh wand) move several
+      millimetres on soft tissue and pull the centre along the segment's long axis.
+    * A joint whose parent carries its axis marker takes, along the directions the motion does
+      not determine (a hinge's axis), the point nearest that marker instead of the parent's
+      own joint: the marker is on the axis, the parent's joint may be far off it.
+
+    Each refitted joint reframes its segment, so its children are refitted in the new frame.
+    """
+    n_frames = pos.shape[0]
+    for i in range(1, len(segments)):
+        s = segments[i]
+        p = segments[s.parent]
+        distal = [
+            m
+            for c in range(i + 1, len(segments))
+            if segments[c].parent == i
+            for m in axis_markers(segments, i, c, dev, tol)
+        ]
+        fit_with = sorted(set(distal)) or s.markers
+        on_axis = axis_markers(segments, s.parent, i, dev, tol)
+        if on_axis:
+            prior = np.nanmean(_local_tracks(p.rot, p.origin, pos[:, on_axis]), axis=(0, 1))
+        else:
+            prior = _joint_prior(segments, s.parent)
+        tracks = _local_tracks(p.rot, p.origin, pos[:, fit_with])
+        c_local, residual, _ = sphere_centre(
+            [tracks[:, k] for k in range(len(fit_with))], prior, min_spread=noise
+        )
+        s.joint = p.origin + np.einsum("fij,j->fi", p.rot, c_local)
+        s.joint_local = c_local
+        s.residual = residual
+        if s.framed:
+            pts = np.concatenate([pos[:, s.markers], s.joint[:, None, :]], axis=1)
+            s.rot, s.origin = _track_rigid(pts, ref)
+        else:
+            s.rot = np.full((n_frames, 3, 3), np.nan)
+            s.origin = s.joint
 
 
 def _claim(
