@@ -255,7 +255,7 @@ def test_bad_messages_are_refused_with_a_reason() -> None:
     assert _reason(_body("frame", "a", mutated)) == "length"
     mutated = list(body)
     mutated[8] = bytes(16 * (P.MAX_JOINTS + 1))
-    assert _reason(_body("frame", "a", mutated)) == "length"
+    assert _reason(_body("frame", "a", mutated)) == "too-many-joints"
     big = b"lm/frame/a/" + bytes(64 * 1024)
     assert _reason(big) == "size"
 

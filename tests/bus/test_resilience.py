@@ -237,7 +237,9 @@ def bad_messages(joints: int, seed: int) -> list[tuple[str, bytes]]:
         out.append(("length", frame("short", joints - 1, i)))
     for i in range(20):
         body = [1, sid, 9, i, 1, 1, "realtime", bytes(12), bytes(16 * (P.MAX_JOINTS + 1)), None]
-        out.append(("length", b"lm/frame/huge/" + msgpack.packb(body, use_bin_type=True)))
+        out.append(
+            ("too-many-joints", b"lm/frame/huge/" + msgpack.packb(body, use_bin_type=True))
+        )
     for i in range(30):
         data = frame("typed", joints, i)
         off = len(b"lm/frame/typed/")
@@ -284,6 +286,8 @@ def test_flood_of_garbage_crashes_nothing_and_is_all_counted(eps: tuple[str, str
     for reason, _ in bad_messages(joints, 3):
         expected[reason] = expected.get(reason, 0) + 1
     ignored = expected.pop("ignored")
+    # Over the size limit but under the sockets' ceiling: forwarded, dropped and counted here.
+    expected["size"] = 1
     with running(broker), LosslessSubscriber(back, stale_after=0.5) as sub:
         # Valid skeletons for "good" and "short" come from a real producer first.
         with Publisher(front, announce_interval=0) as good:
@@ -333,7 +337,8 @@ def test_flood_of_garbage_crashes_nothing_and_is_all_counted(eps: tuple[str, str
         # The broker validated what it would have cached, and kept none of the bad ones.
         stats = fetch_stats(back)
         assert stats is not None
-        assert stats.rejected == {"skeleton-id": 10, "markerset-id": 10, "schema": 5}
+        # (and its counting tap saw the oversized frame)
+        assert stats.rejected == {"skeleton-id": 10, "markerset-id": 10, "schema": 5, "size": 1}
         cached = {(t.kind, t.subject) for t in stats.topics}
         assert ("markerset", "mk") not in cached and ("hello", "fake") not in cached
         # And the bus still works for a producer that shows up afterwards.

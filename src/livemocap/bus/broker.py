@@ -47,10 +47,11 @@ from livemocap import __version__
 from livemocap.bus.cache import LastValueCache
 from livemocap.bus.endpoints import DEFAULT_CONSUMER_ENDPOINT, DEFAULT_PRODUCER_ENDPOINT
 from livemocap.bus.protocol import (
-    MAX_MESSAGE_BYTES,
     PROTOCOL_VERSION,
+    SOCKET_MAX_MESSAGE_BYTES,
     Frame,
     Hello,
+    Limits,
     Markers,
     MessageError,
     Stats,
@@ -58,6 +59,7 @@ from livemocap.bus.protocol import (
     check_subject,
     decode,
     encode,
+    merge_limits,
     now_ns,
     split_topic,
     topic,
@@ -102,10 +104,17 @@ class Broker:
         stats_interval: seconds between stats messages.
         sndhwm: messages queued per consumer before the broker drops for that consumer.
         rcvhwm: messages queued per producer.
-        max_message_bytes: size cap (ZMQ_MAXMSGSIZE on the frontend).
-        max_topics: most topics kept in the cache or counted; further ones are forwarded but
-            neither cached nor counted.
+        max_message_bytes: size cap in bytes (overrides ``limits.max_message_bytes``).
+        max_topics: most topics kept in the cache or counted (overrides ``limits.max_topics``);
+            further ones are forwarded but neither cached nor counted (``too-many-topics``).
         latency_probe_hz: latency samples per second, over all topics (0: none).
+        limits: resource limits (:class:`~livemocap.bus.protocol.Limits`). The proxy forwards
+            without parsing, so consumers drop what breaks their own limits; the broker counts
+            what it sees break its limits in stats ``rejected``, one reason per limit: cached
+            kinds are decoded with them (and never cached when over), frames and markers over
+            ``max_message_bytes`` are counted as ``size`` by the counting tap. Its frontend's
+            ZMQ_MAXMSGSIZE is :data:`~livemocap.bus.protocol.SOCKET_MAX_MESSAGE_BYTES`, a
+            memory cap: a message over it never reaches a consumer.
 
     Raises:
         SecurityError, BusError: an endpoint was refused or could not be bound.
@@ -121,21 +130,25 @@ class Broker:
         stats_interval: float = 1.0,
         sndhwm: int = 10_000,
         rcvhwm: int = 10_000,
-        max_message_bytes: int = MAX_MESSAGE_BYTES,
-        max_topics: int = 4096,
+        max_message_bytes: int | None = None,
+        max_topics: int | None = None,
         latency_probe_hz: float = 20.0,
+        limits: Limits | None = None,
     ) -> None:
         self.name = check_subject(name)
         self.security = security or BusSecurity()
         self.stats_interval = float(stats_interval)
-        self.max_message_bytes = int(max_message_bytes)
+        self.limits = merge_limits(
+            limits, max_message_bytes=max_message_bytes, max_topics=max_topics
+        )
+        self.max_message_bytes = self.limits.max_message_bytes
         self.source = secrets.randbits(64) | 1
-        self.max_topics = int(max_topics)
+        self.max_topics = self.limits.max_topics
         self._probe_every_ns = int(1e9 / latency_probe_hz) if latency_probe_hz > 0 else 0
         self._next_probe = 0
         self._probing = False
         self._rejects = RejectLog(log, f"broker {name!r}")
-        self._cache = LastValueCache(max_entries=max_topics)
+        self._cache = LastValueCache(max_entries=self.max_topics)
         self._topics: dict[bytes, _Topic] = {}
         self._rates_at = time.monotonic_ns()
         self._started_mono = time.monotonic_ns()
@@ -161,7 +174,7 @@ class Broker:
                 fe,
                 bind=True,
                 security=self.security,
-                max_message_bytes=self.max_message_bytes,
+                max_message_bytes=SOCKET_MAX_MESSAGE_BYTES,
                 rcvhwm=rcvhwm,
             )
             self._sockets.append(front)
@@ -316,7 +329,7 @@ class Broker:
                 t = data[:offset]
                 if kind == "stats" or self._cache.get(t) == data:
                     continue  # our own stats, or our own replay of what we already hold
-                msg = decode(data, max_bytes=self.max_message_bytes)
+                msg = decode(data, limits=self.limits)
             except MessageError as exc:
                 self._rejects.add(exc.reason, f"not cached: {exc}")
                 continue
@@ -342,12 +355,18 @@ class Broker:
     def _count(self, batch: int, *, probe: bool = False) -> None:
         recv = self._counter.recv
         topics = self._topics
+        cap = self.max_message_bytes
         now = time.monotonic_ns()
         for _ in range(batch):
             try:
                 data = recv(zmq.NOBLOCK)
             except zmq.Again:
                 break
+            if len(data) > cap:
+                self._rejects.add(
+                    "size", f"forwarded, not counted: {len(data)} bytes, over {cap} bytes"
+                )
+                continue
             i = data.find(b"/", 3, 20)
             j = data.find(b"/", i + 1, i + 66) if i > 0 else -1
             rec = topics.get(data[: j + 1]) if j > 0 else None
@@ -358,6 +377,10 @@ class Broker:
                     continue  # not ours to judge: consumers count it
                 rec = self._topic(data[:offset], kind, subject)
                 if rec is None:
+                    self._rejects.add(
+                        "too-many-topics",
+                        f"forwarded, not counted: {data[:offset]!r}, {self.max_topics} topics",
+                    )
                     continue
             rec.messages += 1
             rec.bytes += len(data)
@@ -365,7 +388,7 @@ class Broker:
             if probe:
                 probe = False  # only the first: it arrived after the probe began
                 try:
-                    msg = decode(data, max_bytes=self.max_message_bytes)
+                    msg = decode(data, limits=self.limits)
                 except MessageError:
                     continue
                 if isinstance(msg, Frame | Markers):

@@ -19,26 +19,32 @@ import math
 import threading
 import time
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Literal, TypeAlias
 
 import msgpack
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from livemocap.errors import LivemocapError, ProtocolError
+from livemocap.errors import ConfigError, LivemocapError, ProtocolError
 from livemocap.model import ROTATION_CHANNELS, TRANSLATION_CHANNELS, Skeleton
 
 __all__ = [
     "CLOCKS",
+    "DEFAULT_LIMITS",
     "KINDS",
     "MAX_JOINTS",
     "MAX_MARKERS",
     "MAX_MESSAGE_BYTES",
+    "MAX_NAME_BYTES",
+    "MAX_SUBJECTS",
     "MAX_SUBJECT_BYTES",
+    "MAX_TEXT_BYTES",
+    "MAX_TOPICS",
     "PROTOCOL_MAJOR",
     "PROTOCOL_MINOR",
     "PROTOCOL_VERSION",
+    "SOCKET_MAX_MESSAGE_BYTES",
     "STREAM_KINDS",
     "Clock",
     "ControlReply",
@@ -46,6 +52,7 @@ __all__ = [
     "Frame",
     "FrameEncoder",
     "Hello",
+    "Limits",
     "MarkerSet",
     "Markers",
     "Message",
@@ -62,6 +69,7 @@ __all__ = [
     "encode_frame",
     "encode_markers",
     "label_set_id",
+    "merge_limits",
     "now_ns",
     "split_topic",
     "subscriptions",
@@ -75,8 +83,13 @@ PROTOCOL_MINOR = 0
 #: The protocol version as text, independent of the package version.
 PROTOCOL_VERSION = f"{PROTOCOL_MAJOR}.{PROTOCOL_MINOR}"
 
-#: Default cap on one message in bytes (also set as ZMQ_MAXMSGSIZE on receiving sockets).
+#: Largest message in bytes the protocol allows (the default and ceiling of
+#: :attr:`Limits.max_message_bytes`).
 MAX_MESSAGE_BYTES = 1 << 20
+#: ZMQ_MAXMSGSIZE of every receiving socket: a memory cap well above any configured limit, so
+#: that a message over the limit reaches Python and is dropped and counted as ``size`` one by
+#: one; only one over this ceiling makes libzmq drop the sender's connection.
+SOCKET_MAX_MESSAGE_BYTES = 4 * MAX_MESSAGE_BYTES
 #: Most nodes (joints and End Sites) one skeleton may have.
 MAX_JOINTS = 1024
 #: Most markers one marker set may have.
@@ -91,6 +104,10 @@ MAX_TEXT_BYTES = 4096
 MAX_LIST_LEN = 4096
 #: Most keys in a msgpack map.
 MAX_MAP_LEN = 64
+#: Ceiling of :attr:`Limits.max_subjects` (subjects one consumer tracks): bounds its memory.
+MAX_SUBJECTS = 65536
+#: Ceiling of :attr:`Limits.max_topics` (topics a broker caches and counts).
+MAX_TOPICS = 65536
 
 TOPIC_ROOT = b"lm/"
 _MAX_KIND_BYTES = 16
@@ -125,13 +142,123 @@ class MessageError(ProtocolError):
 
     Reasons: ``size``, ``topic``, ``msgpack``, ``version``, ``schema``, ``length``,
     ``skeleton-id``, ``markerset-id``, ``unknown-kind`` (well-formed, from a newer minor version),
-    ``unknown-skeleton``, ``unknown-markerset``, ``too-many-subjects``.
+    ``unknown-skeleton``, ``unknown-markerset``; and one per resource limit (:class:`Limits`):
+    ``size`` (message bytes), ``too-many-joints``, ``too-many-markers``, ``subject-too-long``,
+    ``name-too-long``, ``text-too-long``, ``too-many-subjects``, ``too-many-topics``.
     """
 
     def __init__(self, reason: str, detail: str) -> None:
         self.reason = reason
         self.detail = detail
         super().__init__(f"{reason}: {detail}")
+
+
+_LIMIT_FIELDS = {
+    # field: (smallest allowed, ceiling, what)
+    "max_message_bytes": (1024, MAX_MESSAGE_BYTES, "message size in bytes"),
+    "max_subjects": (1, MAX_SUBJECTS, "subjects per consumer"),
+    "max_topics": (1, MAX_TOPICS, "topics the broker caches and counts"),
+    "max_joints": (1, MAX_JOINTS, "nodes per skeleton"),
+    "max_markers": (1, MAX_MARKERS, "markers per marker set"),
+    "max_subject_bytes": (1, MAX_SUBJECT_BYTES, "subject name length in UTF-8 bytes"),
+    "max_name_bytes": (1, MAX_NAME_BYTES, "joint name, label, role, host length in characters"),
+    "max_text_bytes": (1, MAX_TEXT_BYTES, "free text length in characters"),
+}
+
+
+@dataclass(frozen=True, slots=True)
+class Limits:
+    """Resource limits a receiver enforces; each violation is dropped and counted by reason.
+
+    The defaults are the protocol's own limits, which are also the ceilings: a limit may be set
+    lower, never higher (a receiver must accept what the protocol allows a sender to send only up
+    to what it was configured for, and never more than the protocol allows).
+
+    Attributes:
+        max_message_bytes: largest message in bytes (1024 to 1 MiB); reason ``size``.
+        max_subjects: subjects one consumer tracks (1 to 65536); ``too-many-subjects``.
+        max_topics: topics a broker caches and counts (1 to 65536); ``too-many-topics``.
+        max_joints: nodes per skeleton and frame (1 to 1024); ``too-many-joints``.
+        max_markers: markers per marker set and markers message (1 to 4096);
+            ``too-many-markers``.
+        max_subject_bytes: subject name length in UTF-8 bytes (1 to 64); ``subject-too-long``.
+        max_name_bytes: joint names, marker labels, hello role/host/software, in characters
+            (1 to 256); ``name-too-long``.
+        max_text_bytes: descriptions and error texts, in characters (1 to 4096);
+            ``text-too-long``.
+
+    Raises:
+        ConfigError: a value is not an integer in its range (the message names the field and
+            the ceiling).
+    """
+
+    max_message_bytes: int = MAX_MESSAGE_BYTES
+    max_subjects: int = 1024
+    max_topics: int = 4096
+    max_joints: int = MAX_JOINTS
+    max_markers: int = MAX_MARKERS
+    max_subject_bytes: int = MAX_SUBJECT_BYTES
+    max_name_bytes: int = MAX_NAME_BYTES
+    max_text_bytes: int = MAX_TEXT_BYTES
+
+    def __post_init__(self) -> None:
+        problems = self.problems({f: getattr(self, f) for f in _LIMIT_FIELDS})
+        if problems:
+            raise ConfigError("; ".join(f"{k}: {v}" for k, v in problems.items()))
+
+    @staticmethod
+    def problems(values: Mapping[str, object]) -> dict[str, str]:
+        """What is wrong with each of ``values`` (field name -> value); {} when all are fine."""
+        out: dict[str, str] = {}
+        for name, v in values.items():
+            if name not in _LIMIT_FIELDS:
+                out[name] = f"unknown limit; expected one of {', '.join(_LIMIT_FIELDS)}"
+                continue
+            lo, hi, what = _LIMIT_FIELDS[name]
+            if isinstance(v, bool) or not isinstance(v, int):
+                out[name] = f"expected an integer from {lo} to {hi} ({what}), got {v!r}"[:160]
+            elif v > hi:
+                out[name] = (
+                    f"{v} is above the protocol's ceiling of {hi} ({what}); "
+                    "a limit may only be lowered"
+                )
+            elif v < lo:
+                out[name] = f"expected an integer from {lo} to {hi} ({what}), got {v}"
+        return out
+
+    @staticmethod
+    def fields() -> dict[str, tuple[int, int, str]]:
+        """Every limit: name -> (smallest allowed, ceiling, what it limits)."""
+        return dict(_LIMIT_FIELDS)
+
+
+#: The protocol's own limits (also the ceilings).
+DEFAULT_LIMITS = Limits()
+
+
+def merge_limits(
+    limits: Limits | None,
+    *,
+    max_message_bytes: int | None = None,
+    max_subjects: int | None = None,
+    max_topics: int | None = None,
+) -> Limits:
+    """``limits`` (default the protocol's) with the single limits given as arguments replaced.
+
+    Raises:
+        ConfigError: a value is out of its range (above the protocol's ceiling, say).
+    """
+    base = limits or DEFAULT_LIMITS
+    changes = {
+        k: v
+        for k, v in (
+            ("max_message_bytes", max_message_bytes),
+            ("max_subjects", max_subjects),
+            ("max_topics", max_topics),
+        )
+        if v is not None
+    }
+    return replace(base, **changes) if changes else base
 
 
 def now_ns(clock: Clock = "realtime") -> int:
@@ -486,6 +613,8 @@ _SUBJECT_CACHE: dict[bytes, str] = {}
 # Topic bytes -> (kind, subject) of topics already validated: one dict lookup per message.
 _PARSED_TOPICS: dict[bytes, tuple[str, str]] = {}
 _CACHE_LIMIT = 4096
+# How far past the subject limit split_topic looks for the '/' of an over-long subject.
+_LONG_SUBJECT_SEARCH = 4096
 
 
 def check_subject(subject: str) -> str:
@@ -561,6 +690,10 @@ def split_topic(message: bytes) -> tuple[str, str, int]:
         raise MessageError("topic", "no '<kind>/' after 'lm/' (kind is 1-16 lowercase letters)")
     j = message.find(b"/", i + 1, i + 2 + MAX_SUBJECT_BYTES)
     if j <= i + 1:
+        if j < 0 and message.find(b"/", i + 2, i + 2 + _LONG_SUBJECT_SEARCH) > 0:
+            raise MessageError(
+                "subject-too-long", f"subject over the protocol's {MAX_SUBJECT_BYTES} bytes"
+            )
         raise MessageError(
             "topic", f"no '<subject>/' after the kind (subject is 1-{MAX_SUBJECT_BYTES} bytes)"
         )
@@ -976,12 +1109,29 @@ def _clock(v: object) -> Clock:
     raise _schema(f"clock must be one of {CLOCKS}, got {_show(v)}")
 
 
-def _text(v: object, what: str, limit: int = MAX_TEXT_BYTES, *, empty: bool = True) -> str:
+def _text(
+    v: object,
+    what: str,
+    limit: int = MAX_TEXT_BYTES,
+    *,
+    empty: bool = True,
+    reason: str = "schema",
+) -> str:
     if type(v) is not str:
         raise _schema(f"{what} must be a string, got {_show(v)}")
-    if len(v) > limit or (not empty and not v):
-        raise _schema(f"{what} must be {0 if empty else 1}-{limit} characters, got {len(v)}")
+    if len(v) > limit:
+        raise MessageError(reason, f"{what} must be at most {limit} characters, got {len(v)}")
+    if not empty and not v:
+        raise _schema(f"{what} must not be empty")
     return v
+
+
+def _name(v: object, what: str, lim: Limits) -> str:
+    return _text(v, what, lim.max_name_bytes, reason="name-too-long")
+
+
+def _description(v: object, what: str, lim: Limits) -> str:
+    return _text(v, what, lim.max_text_bytes, reason="text-too-long")
 
 
 def _hex_id(v: object, what: str) -> str:
@@ -1002,12 +1152,18 @@ def _bin(v: object, what: str) -> bytes:
     return v
 
 
-def _names(v: object, what: str, n_max: int) -> tuple[str, ...]:
-    if type(v) is not list or not 0 < len(v) <= n_max:
-        raise _schema(f"{what} must be a list of 1-{n_max} strings, got {_show(v)}")
+def _names(v: object, what: str, n_max: int, over: str, name_max: int) -> tuple[str, ...]:
+    if type(v) is not list or not v:
+        raise _schema(f"{what} must be a non-empty list of strings, got {_show(v)}")
+    if len(v) > n_max:
+        raise MessageError(over, f"{what} has {len(v)} entries, the limit is {n_max}")
     for i, s in enumerate(v):
-        if type(s) is not str or not 0 < len(s) <= MAX_NAME_BYTES:
-            raise _schema(f"{what}[{i}] must be a string of 1-{MAX_NAME_BYTES} characters")
+        if type(s) is not str or not s:
+            raise _schema(f"{what}[{i}] must be a non-empty string")
+        if len(s) > name_max:
+            raise MessageError(
+                "name-too-long", f"{what}[{i}] has {len(s)} characters, the limit is {name_max}"
+            )
     return tuple(v)
 
 
@@ -1031,23 +1187,24 @@ def _get(m: Mapping[str, Any], key: str, kind: str) -> Any:
         raise _schema(f"{kind} is missing field {key!r}") from None
 
 
-def _scalars(v: object, what: str) -> dict[str, Scalar]:
+def _scalars(v: object, what: str, lim: Limits) -> dict[str, Scalar]:
     if type(v) is not dict:
         raise _schema(f"{what} must be a map, got {_show(v)}")
     for k, x in v.items():
-        _text(k, f"{what} key", MAX_NAME_BYTES, empty=False)
+        _text(k, f"{what} key", lim.max_name_bytes, empty=False, reason="name-too-long")
         if x is None or type(x) in (bool, int):
             continue
         if type(x) is float:
             continue
-        if type(x) is str and len(x) <= MAX_TEXT_BYTES:
+        if type(x) is str:
+            _description(x, f"{what}[{k!r}]", lim)
             continue
         raise _schema(f"{what}[{k!r}] must be nil, bool, int, float or a short string")
     out: dict[str, Scalar] = v
     return out
 
 
-def _decode_frame(subject: str, body: list[Any]) -> Frame:
+def _decode_frame(subject: str, body: list[Any], lim: Limits) -> Frame:
     if len(body) < 10:
         raise _schema(f"frame body has {len(body)} fields, needs 10")
     _, sid, source, seq, tc, tp, clock, root, rot, trans = body[:10]
@@ -1078,10 +1235,13 @@ def _decode_frame(subject: str, body: list[Any]) -> Frame:
         raise _schema("frame root must be bin of 12 bytes and rotations bin")
     nbytes = len(rot)
     n = nbytes >> 4
-    if nbytes & 15 or not 0 < n <= MAX_JOINTS:
+    if nbytes & 15 or not 0 < n <= lim.max_joints:
+        if n > lim.max_joints and not nbytes & 15:
+            raise MessageError(
+                "too-many-joints", f"frame has {n} rotations, the limit is {lim.max_joints}"
+            )
         raise MessageError(
-            "length",
-            f"frame rotations are {nbytes} bytes: need 16 x J bytes, 1 <= J <= {MAX_JOINTS}",
+            "length", f"frame rotations are {nbytes} bytes: need 16 x J bytes, J >= 1"
         )
     if trans is not None and (type(trans) is not bytes or len(trans) != 12 * n):
         raise MessageError(
@@ -1092,16 +1252,19 @@ def _decode_frame(subject: str, body: list[Any]) -> Frame:
     return Frame._wire(subject, sid, source, seq, tc, tp, clock, root, rot, trans)
 
 
-def _decode_markers(subject: str, body: list[Any]) -> Markers:
+def _decode_markers(subject: str, body: list[Any], lim: Limits) -> Markers:
     if len(body) < 10:
         raise _schema(f"markers body has {len(body)} fields, needs 10")
     lid, source, seq, tc, tp, clock, pos, res, cams = body[1:10]
     pos = _bin(pos, "markers positions")
     n = len(pos) // 12
-    if len(pos) % 12 or not 0 < n <= MAX_MARKERS:
+    if len(pos) % 12 or not 0 < n <= lim.max_markers:
+        if n > lim.max_markers and not len(pos) % 12:
+            raise MessageError(
+                "too-many-markers", f"markers has {n} positions, the limit is {lim.max_markers}"
+            )
         raise MessageError(
-            "length",
-            f"markers positions are {len(pos)} bytes: need 12 x P, 1 <= P <= {MAX_MARKERS}",
+            "length", f"markers positions are {len(pos)} bytes: need 12 x P bytes, P >= 1"
         )
     residuals = cameras = None
     if res is not None:
@@ -1128,10 +1291,13 @@ def _decode_markers(subject: str, body: list[Any]) -> Markers:
     )
 
 
-def _decode_skeleton(subject: str, body: list[Any]) -> SkeletonMessage:
+def _decode_skeleton(subject: str, body: list[Any], lim: Limits) -> SkeletonMessage:
     m = _map(body, "skeleton")
     k = "skeleton"
-    names = _names(_get(m, "names", k), "skeleton names", MAX_JOINTS)
+    names = _names(
+        _get(m, "names", k), "skeleton names", lim.max_joints, "too-many-joints",
+        lim.max_name_bytes,
+    )  # fmt: skip
     n = len(names)
     parents = _bin(_get(m, "parents", k), "skeleton parents")
     offsets = _bin(_get(m, "offsets", k), "skeleton offsets")
@@ -1196,17 +1362,20 @@ def _decode_skeleton(subject: str, body: list[Any]) -> SkeletonMessage:
         sid,
         up_axis=str(up),
         rate=_number(_get(m, "rate", k), "skeleton rate"),
-        description=_text(_get(m, "description", k), "skeleton description"),
+        description=_description(_get(m, "description", k), "skeleton description", lim),
         source=_uint64(_get(m, "source", k), "skeleton source"),
         publish_ns=_int64(_get(m, "t_publish", k), "skeleton publish time"),
         clock=_clock(_get(m, "clock", k)),
     )
 
 
-def _decode_markerset(subject: str, body: list[Any]) -> MarkerSet:
+def _decode_markerset(subject: str, body: list[Any], lim: Limits) -> MarkerSet:
     m = _map(body, "markerset")
     k = "markerset"
-    labels = _names(_get(m, "labels", k), "markerset labels", MAX_MARKERS)
+    labels = _names(
+        _get(m, "labels", k), "markerset labels", lim.max_markers, "too-many-markers",
+        lim.max_name_bytes,
+    )  # fmt: skip
     units = _get(m, "units", k)
     if units not in UNITS:
         raise _schema(f"markerset units must be one of {UNITS}, got {_show(units)}")
@@ -1222,14 +1391,14 @@ def _decode_markerset(subject: str, body: list[Any]) -> MarkerSet:
         lid,
         units=str(units),
         rate=_number(_get(m, "rate", k), "markerset rate"),
-        description=_text(_get(m, "description", k), "markerset description"),
+        description=_description(_get(m, "description", k), "markerset description", lim),
         source=_uint64(_get(m, "source", k), "markerset source"),
         publish_ns=_int64(_get(m, "t_publish", k), "markerset publish time"),
         clock=_clock(_get(m, "clock", k)),
     )
 
 
-def _decode_hello(subject: str, body: list[Any]) -> Hello:
+def _decode_hello(subject: str, body: list[Any], lim: Limits) -> Hello:
     m = _map(body, "hello")
     k = "hello"
     subjects = _get(m, "subjects", k)
@@ -1245,10 +1414,10 @@ def _decode_hello(subject: str, body: list[Any]) -> Hello:
         raise _schema(f"hello pid must be a non-negative integer, got {_show(pid)}")
     return Hello(
         subject,
-        role=_text(_get(m, "role", k), "hello role", MAX_NAME_BYTES),
-        protocol=_text(_get(m, "protocol", k), "hello protocol", MAX_NAME_BYTES),
-        software=_text(_get(m, "software", k), "hello software", MAX_NAME_BYTES),
-        host=_text(_get(m, "host", k), "hello host", MAX_NAME_BYTES),
+        role=_name(_get(m, "role", k), "hello role", lim),
+        protocol=_name(_get(m, "protocol", k), "hello protocol", lim),
+        software=_name(_get(m, "software", k), "hello software", lim),
+        host=_name(_get(m, "host", k), "hello host", lim),
         pid=pid,
         started_ns=_int64(_get(m, "t_start", k), "hello start time"),
         subjects=tuple(subjects),
@@ -1265,7 +1434,7 @@ def _count(v: object, what: str) -> int:
     return v
 
 
-def _decode_stats(subject: str, body: list[Any]) -> Stats:
+def _decode_stats(subject: str, body: list[Any], lim: Limits) -> Stats:
     m = _map(body, "stats")
     k = "stats"
     rejected = _get(m, "rejected", k)
@@ -1316,13 +1485,13 @@ def _decode_stats(subject: str, body: list[Any]) -> Stats:
     )
 
 
-def _decode_control(subject: str, body: list[Any]) -> ControlRequest:
+def _decode_control(subject: str, body: list[Any], lim: Limits) -> ControlRequest:
     m = _map(body, "control")
     op = _text(_get(m, "op", "control"), "control op", 64, empty=False)
-    return ControlRequest(subject, op, _scalars(_get(m, "args", "control"), "control args"))
+    return ControlRequest(subject, op, _scalars(_get(m, "args", "control"), "control args", lim))
 
 
-def _decode_reply(subject: str, body: list[Any]) -> ControlReply:
+def _decode_reply(subject: str, body: list[Any], lim: Limits) -> ControlReply:
     m = _map(body, "reply")
     ok = _get(m, "ok", "reply")
     if type(ok) is not bool:
@@ -1330,8 +1499,8 @@ def _decode_reply(subject: str, body: list[Any]) -> ControlReply:
     return ControlReply(
         subject,
         ok,
-        _text(_get(m, "error", "reply"), "reply error"),
-        _scalars(_get(m, "result", "reply"), "reply result"),
+        _description(_get(m, "error", "reply"), "reply error", lim),
+        _scalars(_get(m, "result", "reply"), "reply result", lim),
     )
 
 
@@ -1347,12 +1516,17 @@ _DECODERS: dict[str, Any] = {
 }
 
 
-def decode(message: bytes, *, max_bytes: int = MAX_MESSAGE_BYTES) -> Message:
+def decode(
+    message: bytes, *, max_bytes: int | None = None, limits: Limits = DEFAULT_LIMITS
+) -> Message:
     """Decode and validate one message (the bytes of one ZeroMQ frame).
 
     Args:
         message: the received bytes.
-        max_bytes: size cap; larger messages are refused before parsing.
+        max_bytes: size cap in bytes (default ``limits.max_message_bytes``); larger messages
+            are refused before parsing.
+        limits: the receiver's resource limits (:class:`Limits`); each violation raises with
+            its own reason.
 
     Returns:
         The message object; numpy arrays in it are read-only views of the received bytes.
@@ -1360,8 +1534,9 @@ def decode(message: bytes, *, max_bytes: int = MAX_MESSAGE_BYTES) -> Message:
     Raises:
         MessageError: with ``reason`` telling what was wrong (see :class:`MessageError`).
     """
-    if len(message) > max_bytes:
-        raise MessageError("size", f"message of {len(message)} bytes exceeds {max_bytes} bytes")
+    cap = limits.max_message_bytes if max_bytes is None else max_bytes
+    if len(message) > cap:
+        raise MessageError("size", f"message of {len(message)} bytes exceeds {cap} bytes")
     i = message.find(b"/", 3, 4 + _MAX_KIND_BYTES)
     j = message.find(b"/", i + 1, i + 2 + MAX_SUBJECT_BYTES) if i > 3 else -1
     known = _PARSED_TOPICS.get(message[: j + 1]) if j > 0 else None
@@ -1370,9 +1545,15 @@ def decode(message: bytes, *, max_bytes: int = MAX_MESSAGE_BYTES) -> Message:
         if len(_PARSED_TOPICS) >= _CACHE_LIMIT:
             _PARSED_TOPICS.clear()
         _PARSED_TOPICS[message[:offset]] = (kind, subject)
+        j = offset - 1
     else:
         kind, subject = known
         offset = j + 1
+    if j - i - 1 > limits.max_subject_bytes:
+        raise MessageError(
+            "subject-too-long",
+            f"subject of {j - i - 1} bytes, the limit is {limits.max_subject_bytes}",
+        )
     try:
         body = msgpack.unpackb(
             memoryview(message)[offset:],
@@ -1380,13 +1561,17 @@ def decode(message: bytes, *, max_bytes: int = MAX_MESSAGE_BYTES) -> Message:
             use_list=True,
             strict_map_key=True,
             max_str_len=MAX_TEXT_BYTES,
-            max_bin_len=max_bytes,
+            max_bin_len=cap,
             max_array_len=MAX_LIST_LEN,
             max_map_len=MAX_MAP_LEN,
             max_ext_len=0,
             timestamp=0,
         )
     except _UNPACK_ERRORS as exc:
+        if "max_str_len" in str(exc):
+            raise MessageError(
+                "text-too-long", f"{kind} holds a string over {MAX_TEXT_BYTES} bytes ({exc})"
+            ) from None
         raise MessageError(
             "msgpack", f"{kind} body is not one valid msgpack value ({exc})"
         ) from None
@@ -1394,8 +1579,8 @@ def decode(message: bytes, *, max_bytes: int = MAX_MESSAGE_BYTES) -> Message:
         _check_envelope(kind, body)
     try:
         if kind == "frame":
-            return _decode_frame(subject, body)
-        msg: Message = _DECODERS[kind](subject, body)
+            return _decode_frame(subject, body, limits)
+        msg: Message = _DECODERS[kind](subject, body, limits)
     except (TypeError, ValueError, KeyError, IndexError, AttributeError, OverflowError) as exc:
         # A safety net: the checks above are meant to catch everything, but hostile input must
         # never escape as anything but a MessageError (a receiver would die of it).

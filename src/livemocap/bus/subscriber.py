@@ -25,9 +25,10 @@ import zmq
 
 from livemocap.bus.endpoints import DEFAULT_CONSUMER_ENDPOINT
 from livemocap.bus.protocol import (
-    MAX_MESSAGE_BYTES,
+    SOCKET_MAX_MESSAGE_BYTES,
     Frame,
     Hello,
+    Limits,
     Markers,
     MarkerSet,
     Message,
@@ -37,6 +38,7 @@ from livemocap.bus.protocol import (
     check_frame,
     check_markers,
     decode,
+    merge_limits,
     subscriptions,
 )
 from livemocap.bus.rejects import RejectLog
@@ -184,6 +186,10 @@ class SubscriberStats:
             same stream and source (duplicates or out of order); delivered anyway.
         connected: connections with a completed handshake now open.
         disconnects: connections lost so far.
+        dropped_connections: connections libzmq closed because a message exceeded
+            :data:`~livemocap.bus.protocol.SOCKET_MAX_MESSAGE_BYTES` (or broke ZMTP); connected
+            again at once. Messages over the configured limit but under that ceiling are
+            counted one by one in ``rejected["size"]`` instead.
         handshake_failures: handshakes refused (e.g. CURVE key mismatch).
     """
 
@@ -198,6 +204,7 @@ class SubscriberStats:
     reordered: int = 0
     connected: int = 0
     disconnects: int = 0
+    dropped_connections: int = 0
     handshake_failures: int = 0
 
     @property
@@ -221,13 +228,17 @@ class _Subscriber:
         security: BusSecurity | None = None,
         stale_after: float = 1.0,
         rcvhwm: int = 10_000,
-        max_message_bytes: int = MAX_MESSAGE_BYTES,
-        max_subjects: int = 1024,
+        max_message_bytes: int | None = None,
+        max_subjects: int | None = None,
+        limits: Limits | None = None,
     ) -> None:
         self.security = security or BusSecurity()
         self.stale_after = float(stale_after)
-        self.max_message_bytes = int(max_message_bytes)
-        self.max_subjects = int(max_subjects)
+        self.limits = merge_limits(
+            limits, max_message_bytes=max_message_bytes, max_subjects=max_subjects
+        )
+        self.max_message_bytes = self.limits.max_message_bytes
+        self.max_subjects = self.limits.max_subjects
         self.stats = SubscriberStats()
         self._stale_ns = int(self.stale_after * 1e9)
         self._subjects: dict[str, SubjectState] = {}
@@ -252,7 +263,8 @@ class _Subscriber:
                 eps,
                 bind=bind,
                 security=self.security,
-                max_message_bytes=self.max_message_bytes,
+                # The memory cap only: the configured limit is enforced per message (counted).
+                max_message_bytes=SOCKET_MAX_MESSAGE_BYTES,
                 rcvhwm=rcvhwm,
             )
             for prefix in subscriptions(kinds, subjects):
@@ -323,6 +335,7 @@ class _Subscriber:
             self._monitor.poll()
             self.stats.connected = self._monitor.ready
             self.stats.disconnects = self._monitor.disconnects
+            self.stats.dropped_connections = self._monitor.dropped
             self.stats.handshake_failures = self._monitor.handshake_failures
         self._check_stale(now)
         return n
@@ -356,7 +369,7 @@ class _Subscriber:
                     self._on_skeleton(st, replace(seen, received_ns=rx), data)
                     return
         try:
-            msg = decode(data, max_bytes=self.max_message_bytes)
+            msg = decode(data, limits=self.limits)
         except MessageError as exc:
             if exc.reason == "unknown-kind":
                 self.stats.ignored += 1
@@ -635,8 +648,12 @@ class LatestSubscriber(_Subscriber):
         security: keys and policy.
         stale_after: seconds without frames or markers after which a subject is stale.
         rcvhwm: messages queued in ZeroMQ before new ones are dropped.
-        max_message_bytes: size cap (also ZMQ_MAXMSGSIZE).
-        max_subjects: most subjects tracked; messages of further subjects are rejected.
+        max_message_bytes: size cap in bytes (overrides ``limits.max_message_bytes``); larger
+            messages are dropped and counted as ``size``.
+        max_subjects: most subjects tracked (overrides ``limits.max_subjects``); messages of
+            further subjects are counted as ``too-many-subjects``.
+        limits: every resource limit (:class:`~livemocap.bus.protocol.Limits`; default the
+            protocol's); each violation is dropped and counted under its own reason.
     """
 
     def __init__(
@@ -649,8 +666,9 @@ class LatestSubscriber(_Subscriber):
         security: BusSecurity | None = None,
         stale_after: float = 1.0,
         rcvhwm: int = 10_000,
-        max_message_bytes: int = MAX_MESSAGE_BYTES,
-        max_subjects: int = 1024,
+        max_message_bytes: int | None = None,
+        max_subjects: int | None = None,
+        limits: Limits | None = None,
     ) -> None:
         super().__init__(
             endpoints,
@@ -662,6 +680,7 @@ class LatestSubscriber(_Subscriber):
             rcvhwm=rcvhwm,
             max_message_bytes=max_message_bytes,
             max_subjects=max_subjects,
+            limits=limits,
         )
         self._update = Update()
 
@@ -749,7 +768,7 @@ class LosslessSubscriber(_Subscriber):
 
     Args:
         endpoints, subjects, kinds, bind, security, stale_after, max_message_bytes,
-        max_subjects: as in :class:`LatestSubscriber`.
+        max_subjects, limits: as in :class:`LatestSubscriber`.
         rcvhwm: messages ZeroMQ may queue for this subscriber.
         pending: frames or markers held per subject while their skeleton or marker set is
             unknown (at most 64 subjects hold some at once).
@@ -765,8 +784,9 @@ class LosslessSubscriber(_Subscriber):
         security: BusSecurity | None = None,
         stale_after: float = 1.0,
         rcvhwm: int = 100_000,
-        max_message_bytes: int = MAX_MESSAGE_BYTES,
-        max_subjects: int = 1024,
+        max_message_bytes: int | None = None,
+        max_subjects: int | None = None,
+        limits: Limits | None = None,
         pending: int = 1024,
     ) -> None:
         self._pending_per_subject = int(pending)
@@ -780,6 +800,7 @@ class LosslessSubscriber(_Subscriber):
             rcvhwm=rcvhwm,
             max_message_bytes=max_message_bytes,
             max_subjects=max_subjects,
+            limits=limits,
         )
         #: Every gap seen so far, in order.
         self.gaps: list[Gap] = []

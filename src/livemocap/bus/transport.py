@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import time
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -46,7 +47,10 @@ def open_socket(
         endpoints: endpoints to bind (``bind``) or connect to; a TCP port "*" picks a free port.
         bind: bind instead of connect.
         security: keys and policy (see :mod:`livemocap.bus.security`).
-        max_message_bytes: ZMQ_MAXMSGSIZE: a peer sending a bigger frame is disconnected.
+        max_message_bytes: ZMQ_MAXMSGSIZE, a memory cap: libzmq drops a bigger frame and the
+            connection it came on (data sockets use
+            :data:`~livemocap.bus.protocol.SOCKET_MAX_MESSAGE_BYTES`, above any configured limit,
+            and enforce the limit per message in Python).
         sndhwm, rcvhwm: high-water marks in messages (0 = unlimited).
         linger_ms: how long close() may wait to flush queued messages.
         options: further integer socket options, set before any peer can connect.
@@ -78,7 +82,7 @@ def open_socket(
         for opt, value in (options or {}).items():
             sock.setsockopt(opt, value)
         apply_curve(sock, bind=bind, security=security)
-        monitor = ConnectionMonitor(sock)
+        monitor = ConnectionMonitor(sock, connects=() if bind else tuple(endpoints))
         actual = []
         for ep in endpoints:
             try:
@@ -99,10 +103,22 @@ def open_socket(
 class ConnectionMonitor:
     """Counts a socket's connections from ZeroMQ monitor events, without blocking.
 
+    A connection that libzmq closes on a protocol error (a frame over ZMQ_MAXMSGSIZE, a broken
+    ZMTP frame) is not reconnected by libzmq: on a connecting socket that is a disconnect that
+    no reconnect attempt follows. The monitor counts it in ``dropped`` and connects the endpoint
+    again itself, so a consumer never goes deaf for good. (On a binding socket libzmq 4.3
+    reports no event for it at all; the sender reconnects.)
+
+    Args:
+        sock: the socket to watch.
+        connects: the endpoints ``sock`` connects to (empty for a binding socket).
+
     Attributes:
         ready: connections whose ZMTP (and CURVE) handshake succeeded and that are still open.
         open: TCP/IPC connections now open, handshaken or not.
         disconnects: connections lost so far.
+        dropped: connections libzmq closed on a protocol error (an oversized or broken frame)
+            and this monitor re-connected.
         handshake_failures: handshakes that failed (wrong mechanism, refused key, bad greeting).
     """
 
@@ -110,23 +126,31 @@ class ConnectionMonitor:
         zmq.EVENT_CONNECTED
         | zmq.EVENT_ACCEPTED
         | zmq.EVENT_DISCONNECTED
+        | zmq.EVENT_CONNECT_DELAYED
+        | zmq.EVENT_CONNECT_RETRIED
         | zmq.EVENT_HANDSHAKE_SUCCEEDED
         | zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL
         | zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL
         | zmq.EVENT_HANDSHAKE_FAILED_AUTH
     )
+    #: After a disconnect libzmq schedules its reconnect at once (CONNECT_RETRIED): one that
+    #: has not come this long after is a connection libzmq gave up on.
+    ABANDONED_AFTER_S = 0.3
     _FAILED = (
         zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL
         | zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL
         | zmq.EVENT_HANDSHAKE_FAILED_AUTH
     )
 
-    def __init__(self, sock: zmq.Socket[Any]) -> None:
+    def __init__(self, sock: zmq.Socket[Any], connects: Sequence[str] = ()) -> None:
         self.socket: zmq.Socket[Any] = sock.get_monitor_socket(self._EVENTS)
         self._sock = sock
+        self._connects = {e.encode(): e for e in connects}
         self._pending: list[int] = []
         self._ready: set[int] = set()
+        self._lost: dict[bytes, float] = {}
         self.disconnects = 0
+        self.dropped = 0
         self.handshake_failures = 0
 
     @property
@@ -148,7 +172,10 @@ class ConnectionMonitor:
             except zmq.ZMQError:  # monitor closed under us (socket closing)
                 break
             event, value = int(ev["event"]), int(ev["value"])
-            if event in (zmq.EVENT_CONNECTED, zmq.EVENT_ACCEPTED):
+            if event in (zmq.EVENT_CONNECT_RETRIED, zmq.EVENT_CONNECT_DELAYED):
+                self._lost.pop(ev["endpoint"], None)  # libzmq reconnects by itself
+            elif event in (zmq.EVENT_CONNECTED, zmq.EVENT_ACCEPTED):
+                self._lost.pop(ev["endpoint"], None)
                 self._pending.append(value)
             elif event == zmq.EVENT_HANDSHAKE_SUCCEEDED:
                 # The event carries no fd: the oldest connection still handshaking is the one.
@@ -160,9 +187,34 @@ class ConnectionMonitor:
                     self.disconnects += 1
                 elif value in self._pending:
                     self._pending.remove(value)
+                if ev["endpoint"] in self._connects:
+                    self._lost[ev["endpoint"]] = time.monotonic()
             elif event & self._FAILED:
                 self.handshake_failures += 1
+        if self._lost:
+            self._reconnect_abandoned()
         return len(self._ready) != before
+
+    def _reconnect_abandoned(self) -> None:
+        now = time.monotonic()
+        for raw, since in list(self._lost.items()):
+            if now - since < self.ABANDONED_AFTER_S:
+                continue
+            del self._lost[raw]
+            ep = self._connects[raw]
+            self.dropped += 1
+            log.warning(
+                "connection to %s closed by libzmq on a protocol error (most likely a message "
+                "over %d bytes); connecting again",
+                ep,
+                self._sock.getsockopt(zmq.MAXMSGSIZE),
+            )
+            with contextlib.suppress(zmq.ZMQError):
+                self._sock.disconnect(ep)
+            try:
+                self._sock.connect(ep)
+            except zmq.ZMQError as exc:
+                log.error("cannot connect %s again: %s", ep, exc)
 
     def close(self) -> None:
         """Stop monitoring and close the monitor socket."""
