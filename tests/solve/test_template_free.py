@@ -159,7 +159,7 @@ def test_sphere_fit_finds_a_hinge_centre_nearest_the_parent_joint(parent: str, c
 
 @pytest.mark.data
 def test_joint_centres_against_plug_in_gaits(processed: C3DFile) -> None:
-    # Measured 2025 (docs/solve.md): hips 18-52 mm, knees 31-76, ankles 44-82 from Plug-in
+    # Measured 2026-12-14 (docs/solve.md): hips 18-52 mm, knees 31-76, ankles 44-82 from Plug-in
     # Gait's centres (the issue asks for 30; walking hardly determines a hinge's position along
     # its axis). These bounds guard the refit from the distal axis marker against regressions.
     from livemocap.kinematics import world_positions
