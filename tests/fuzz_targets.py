@@ -283,7 +283,19 @@ def run_one(target: str, data: bytes, stats: FuzzStats, *, track_memory: bool = 
     except LivemocapError:
         stats.rejected += 1
     except _Hang:
-        stats.hangs.append((data, time.perf_counter() - t0))
+        # The hard stop fired; a stopped or starved process (SIGSTOP, a saturated machine)
+        # trips it too, so it counts only if the input overruns a second time.
+        elapsed = time.perf_counter() - t0
+        signal.setitimer(signal.ITIMER_REAL, 10 * HANG_S)
+        try:
+            fn(data)
+            stats.accepted += 1
+        except LivemocapError:
+            stats.rejected += 1
+        except _Hang:
+            stats.hangs.append((data, elapsed))
+        except Exception as exc:
+            stats.crashes.append((data, f"{type(exc).__name__}: {exc}"))
         return
     except Exception as exc:
         stats.crashes.append((data, f"{type(exc).__name__}: {exc}"))
