@@ -224,7 +224,10 @@ def test_tcp_server_restart_is_reconnected_and_garbage_is_resynced(clip, templat
                 c.sendall(b"\x01\x02garbage" * 10)
             em.run(max_frames=30)
             em.close()  # Axis quits
-            got = bp.drain(5.0, until=lambda g: any(s.stale for s in g.stale))
+            # The subscriber and the receiver's sink time the silence separately: wait for both.
+            got = bp.drain(
+                5.0, until=lambda g: any(s.stale for s in g.stale) and sink.is_stale("a")
+            )
             assert sink.is_stale("a") and rx.stats.disconnects == 1
             em2 = AxisBroadcaster(
                 clip, transport="tcp", port=port, binary=True, speed=10, subjects=("a",)

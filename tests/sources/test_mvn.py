@@ -218,7 +218,11 @@ def test_changed_scale_replaces_the_skeleton_and_a_restart_is_picked_up(clip) ->
         with running(rx):
             with MvnStreamer(clip, port=rx.port, speed=10, subjects=("jane",)) as em:
                 em.run(max_frames=40)
-            got = bp.drain(5.0, until=lambda g: any(s.stale for s in g.stale))
+            # The bus subscriber and the receiver's sink time the silence separately: wait
+            # for both to have seen it.
+            got = bp.drain(
+                5.0, until=lambda g: any(s.stale for s in g.stale) and sink.is_stale("mvn0")
+            )
             assert sink.is_stale("mvn0")
             # The streamer comes back (sample counter from 0 again) with a recalibrated body.
             with MvnStreamer(taller, port=rx.port, speed=10, subjects=("jane",)) as em2:

@@ -392,7 +392,10 @@ def test_source_disappears_goes_stale_and_returns(clip) -> None:  # type: ignore
             assert _wait(lambda: rx.definitions is not None, step=lambda: srv.service(0.02))
             srv.run(max_frames=40)
             srv.close()  # Motive quits
-            got = bp.drain(5.0, until=lambda g: any(s.stale for s in g.stale))
+            # The subscriber and the receiver's sink time the silence separately: wait for both.
+            got = bp.drain(
+                5.0, until=lambda g: any(s.stale for s in g.stale) and sink.is_stale("alice")
+            )
             assert any(s.subject == "alice" and s.stale for s in got.stale)
             assert sink.is_stale("alice") and rx.stats.stale_events == 1
             before = len(got.frames_of("alice"))

@@ -31,6 +31,7 @@ what Xsens' own plug-ins assume); ``units`` selects.
 from __future__ import annotations
 
 import logging
+import math
 import socket
 import struct
 import time
@@ -70,6 +71,9 @@ log = logging.getLogger(__name__)
 DEFAULT_PORT = 9763
 HEADER = struct.Struct(">6sIBBIBBBBHH")
 MAGIC = b"MXTP"
+# The header after its ID string, for the fast path of single-datagram poses.
+_HEADER_FIELDS = struct.Struct(">IBBIBBBBHH")
+_POSE_ID = b"MXTP02"
 
 #: The 23 body segments by id (1-based): name and parent id (0 for the root).
 BODY_SEGMENTS: tuple[tuple[str, int], ...] = (
@@ -123,6 +127,7 @@ _FINGERS: tuple[tuple[str, int], ...] = (
 )
 _CHANNELS = ("Xposition", "Yposition", "Zposition", "Zrotation", "Xrotation", "Yrotation")
 _SEGMENT_DTYPE = np.dtype([("id", ">i4"), ("p", ">f4", 3), ("q", ">f4", 4)])
+_BE_F4 = np.dtype(">f4")
 _MAX_PENDING = 16
 
 
@@ -358,6 +363,9 @@ def segment_hierarchy(ids: NDArray[np.int32], props: int) -> tuple[list[str], li
 class _Character:
     subject: str
     ids: NDArray[np.int32] | None = None
+    # The segment ids as a pose datagram carries them (big-endian int32 at a 32-byte stride):
+    # the fast path's check that a datagram has exactly the known segments, in order.
+    ids_wire: bytes = b""
     parents: NDArray[np.int64] | None = None
     to_local: WorldToLocal | None = None
     names: tuple[str, ...] = ()
@@ -418,9 +426,15 @@ class MvnReceiver(Receiver):
             ch = self.characters[cid] = _Character(f"{self.subject_prefix}{cid}")
         return ch
 
+    #: Decode single-datagram poses of a known character with :meth:`_fast_pose` (False: every
+    #: datagram takes the general path; the tests compare the two).
+    fast = True
+
     def on_datagram(
         self, sock: socket.socket, data: bytes, addr: tuple[str, int], now: int
     ) -> None:
+        if self.fast and data.startswith(_POSE_ID) and self._fast_pose(data, now):
+            return
         h = decode_header(data)
         payload = data[HEADER.size :]
         if h.message_type not in (2, 12, 13, 25):
@@ -444,6 +458,33 @@ class MvnReceiver(Receiver):
             ch.meta.update(decode_meta(payload))
         else:
             ch.timecode = decode_timecode(payload)
+
+    def _fast_pose(self, data: bytes, now: int) -> bool:
+        """The common datagram: a whole type-02 pose of a known character with the segments it
+        had before, in the same order. Reads the records straight into the character's world
+        to local input and returns True; returns False (nothing changed) for anything else,
+        which then takes the general path with its checks and errors."""
+        if len(data) < HEADER.size:
+            return False
+        sample, dgram, items, tc, cid, _b, _p, _f, _r, size = _HEADER_FIELDS.unpack_from(data, 6)
+        ch = self.characters.get(cid)
+        n = 32 * items
+        if (
+            dgram != 0x80
+            or ch is None
+            or ch.to_local is None
+            or len(data) != HEADER.size + n
+            or (size and size != n)
+            or data[HEADER.size : HEADER.size + 4] != ch.ids_wire[:4]
+        ):
+            return False
+        rec = np.frombuffer(data, _BE_F4, 8 * items, HEADER.size).reshape(items, 8)
+        if rec[:, 0].tobytes() != ch.ids_wire:
+            return False
+        # Column 0 receives the ids' bits as floats: the buffer's free column, never read.
+        ch.to_local.buffer[:items] = rec
+        self._publish_pose(ch, sample, tc, now)
+        return True
 
     def _assemble(self, h: Header, payload: bytes) -> tuple[Header, bytes] | None:
         key = (h.character_id, h.message_type, h.sample_counter)
@@ -485,29 +526,52 @@ class MvnReceiver(Receiver):
             if ch.ids is None or not np.array_equal(ch.ids, ids):
                 names, parents = segment_hierarchy(ids, h.props)
                 ch.ids = ids
+                ch.ids_wire = ids.astype(">i4").tobytes()
                 ch.names = tuple(names)
                 ch.parents = np.array(parents, dtype=np.int64)
-                ch.to_local = WorldToLocal(ch.parents)
+                # Z up, stream unit -> Y up, metres, folded into world -> local.
+                ch.to_local = WorldToLocal(
+                    ch.parents,
+                    rotation_map=self.axes.rotation_matrix,
+                    position_map=self.axes.position_matrix,
+                )
                 ch.scale_applied = False
                 self.sink.forget(ch.subject)
-        # Z up, stream unit -> Y up, metres; world orientations -> local.
-        rot, pos = self.axes(rot_in, pos_in)
         assert ch.to_local is not None
-        local_rot, local_trans = ch.to_local(rot, pos)
-        self._update_rate(ch, h)
-        if not self.sink.has_skeleton(ch.subject) or (ch.scale and not ch.scale_applied):
-            self._define(ch, local_trans)
-        self.sink.frame(ch.subject, local_rot, local_trans, capture_ns=time.time_ns(), now_ns=now)
-        ch.last_sample = h.sample_counter
+        buf = ch.to_local.buffer
+        buf[: len(ids), 1:4] = pos_in
+        buf[: len(ids), 4:8] = rot_in
+        self._publish_pose(ch, h.sample_counter, h.time_code, now)
 
-    def _update_rate(self, ch: _Character, h: Header) -> None:
-        if ch.last_tc >= 0 and h.time_code > ch.last_tc and ch.last_sample >= 0:
-            frames = (h.sample_counter - ch.last_sample) % (1 << 32)
+    def _publish_pose(self, ch: _Character, sample: int, time_code: int, now: int) -> None:
+        """World to local of the pose in ``ch.to_local.buffer``, then the bus."""
+        assert ch.to_local is not None
+        pose = ch.to_local.pose()
+        if not math.isfinite(float(np.add.reduce(pose, None))):
+            raise DatagramError("malformed", "pose has NaN or infinite values", 24)
+        local_rot, local_trans = pose[:, :4], pose[:, 4:]
+        self._update_rate(ch, sample, time_code)
+        rescaled = ch.scale is not None and not ch.scale_applied
+        if rescaled or not self.sink.has_skeleton(ch.subject):
+            self._define(ch, local_trans)
+        self.sink.frame(
+            ch.subject,
+            local_rot,
+            local_trans,
+            capture_ns=time.time_ns(),
+            now_ns=now,
+            finite=True,
+        )
+        ch.last_sample = sample
+
+    def _update_rate(self, ch: _Character, sample: int, time_code: int) -> None:
+        if ch.last_tc >= 0 and time_code > ch.last_tc and ch.last_sample >= 0:
+            frames = (sample - ch.last_sample) % (1 << 32)
             if 0 < frames < 1000:
-                rate = 1000.0 * frames / (h.time_code - ch.last_tc)
+                rate = 1000.0 * frames / (time_code - ch.last_tc)
                 if 1.0 <= rate <= 10_000.0:
                     ch.rate = round(rate, 2)
-        ch.last_tc = h.time_code
+        ch.last_tc = time_code
 
     def _define(self, ch: _Character, local_trans: NDArray[np.float64]) -> None:
         assert ch.ids is not None and ch.parents is not None

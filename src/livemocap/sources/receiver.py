@@ -40,6 +40,8 @@ if TYPE_CHECKING:
     from livemocap.bus.publisher import Publisher
 
 __all__ = [
+    "MIRROR_Z_POSITION",
+    "MIRROR_Z_ROTATION",
     "AxesMap",
     "BusSink",
     "DatagramError",
@@ -178,6 +180,12 @@ def mirror_z(rotations: ArrayLike, positions: ArrayLike) -> tuple[FloatArray, Fl
     return q, p
 
 
+#: :func:`mirror_z` as (4, 4) and (3, 3) matrices on row vectors (``q @ M``, ``p @ M``), for
+#: folding it into :class:`WorldToLocal`.
+MIRROR_Z_ROTATION = np.diag([1.0, -1.0, -1.0, 1.0])
+MIRROR_Z_POSITION = np.diag([1.0, 1.0, -1.0])
+
+
 def _bilinear_tensors() -> tuple[FloatArray, FloatArray]:
     """Constant tensors that turn quaternion math into one matrix product per frame.
 
@@ -207,39 +215,117 @@ def _bilinear_tensors() -> tuple[FloatArray, FloatArray]:
 
 
 _CONJ_PRODUCT, _ROTATION = _bilinear_tensors()
+_add_reduce = np.add.reduce
 
 
 class WorldToLocal:
     """World segment poses to local joint poses for one skeleton (see :func:`local_from_world`).
 
+    Everything that depends only on the tree is precomputed here, so a pose costs a handful of
+    array operations whatever J is: one gather of every product of parent and child values the
+    formulas need (``conj(q_parent) * q`` is bilinear, ``R(q_parent)^T (x - x_parent)`` is cubic
+    in the inputs) and one matrix product with constant weights. A root has a virtual parent,
+    an identity pose at the origin (the buffer's last row), so it needs no special case.
+
+    Linear maps of the result (a change of axes and units, a mirror) commute with world to
+    local (``C (conj(p) q) C^-1 = conj(C p C^-1) (C q C^-1)``), so they are folded into the
+    weights and cost nothing per pose.
+
     Args:
-        parents: (J,) parent index per joint, -1 for roots (captured once: receivers keep one
-            per skeleton, so each datagram costs a few array operations).
+        parents: (J,) parent index per joint, -1 for roots.
+        rotation_map: optional (4, 4) matrix applied to every local rotation as a row vector
+            (w, x, y, z) @ M, e.g. :attr:`AxesMap.rotation_matrix`.
+        position_map: optional (3, 3) matrix applied to every local translation as a row
+            vector, e.g. :attr:`AxesMap.position_matrix` (units included).
+
+    Attributes:
+        buffer: (J + 1, 8) float64 input rows ``[free, x, y, z, qw, qx, qy, qz]`` for
+            :meth:`pose`; column 0 is not read (a decoder may copy an id there), the last row is
+            the virtual parent and must not be written.
     """
 
-    def __init__(self, parents: ArrayLike) -> None:
-        par = np.asarray(parents, dtype=np.int64)
-        self.root = par < 0
-        self.any_root = bool(self.root.any())
-        self.pi = np.where(self.root, 0, par)
+    #: Columns of :attr:`buffer`.
+    POSITION = slice(1, 4)
+    ROTATION = slice(4, 8)
+
+    def __init__(
+        self,
+        parents: ArrayLike,
+        *,
+        rotation_map: ArrayLike | None = None,
+        position_map: ArrayLike | None = None,
+    ) -> None:
+        par = np.asarray(parents, dtype=np.int64).reshape(-1)
+        n = len(par)
+        if n and (par.max() >= n or par.min() < -1):
+            raise ValueError(f"parents must be -1 or in 0..{n - 1}")
+        self.n_joints = n
+        rmap = np.eye(4) if rotation_map is None else np.asarray(rotation_map, np.float64)
+        pmap = np.eye(3) if position_map is None else np.asarray(position_map, np.float64)
+        cols = 11  # buffer columns 8:11 hold x - x_parent, filled by pose()
+        self._cols = cols
+        self._pi = np.where(par < 0, n, par)
+        # Per product term k (a column of the gathered (3, J, K) array): three buffer cells.
+        # Bilinear terms q_parent[a] * q[b] take the constant 1 (the virtual row's w) third.
+        rot3 = (_ROTATION.reshape(16, 3, 3) @ pmap).reshape(4, 4, 3, 3)
+        par_col, own_col, third, weights = [], [], [], []
+        for a in range(4):
+            for b in range(4):
+                par_col.append(4 + a)
+                own_col.append(("own", 4 + b))
+                third.append(("one", 0))
+                weights.append(np.concatenate([_CONJ_PRODUCT[4 * a + b] @ rmap, np.zeros(3)]))
+        for a in range(4):
+            for b in range(a, 4):
+                # q_parent[a] q_parent[b] is symmetric: one term for both orders.
+                coef = rot3[a, b] + (rot3[b, a] if a != b else 0.0)
+                for i in range(3):
+                    par_col.append(4 + a)
+                    own_col.append(("par", 4 + b))
+                    third.append(("own", 8 + i))
+                    weights.append(np.concatenate([np.zeros(4), coef[i]]))
+        self._weights = np.array(weights)
+        own_row = np.arange(n) * cols
+        par_row = self._pi * cols
+        one = n * cols + 4  # the virtual row's w: always 1.0
+
+        def cells(spec: list[tuple[str, int]]) -> NDArray[np.intp]:
+            out = np.empty((n, len(spec)), np.intp)
+            for k, (who, c) in enumerate(spec):
+                out[:, k] = one if who == "one" else (own_row if who == "own" else par_row) + c
+            return out
+
+        self._cells = np.stack([cells([("par", c) for c in par_col]), cells(own_col), cells(third)])
+        self._buf = np.zeros((n + 1, cols))
+        self._buf[n, 4] = 1.0
+        self._flat = self._buf.reshape(-1)
+        self.buffer = self._buf[:, :8]
+        self._x = self._buf[:n, 1:4]
+        self._d = self._buf[:n, 8:11]
+        self._px = self._buf[:, 1:4]
+
+    def pose(self) -> FloatArray:
+        """(J, 7) local poses ``[w, x, y, z, tx, ty, tz]`` (maps applied) of :attr:`buffer`."""
+        np.subtract(self._x, self._px.take(self._pi, 0), out=self._d)
+        t = self._flat.take(self._cells)
+        out: FloatArray = (t[0] * t[1] * t[2]) @ self._weights
+        return out
 
     def __call__(
         self, world_rotations: ArrayLike, world_positions: ArrayLike
     ) -> tuple[FloatArray, FloatArray]:
-        """((J, 4) local rotations, (J, 3) local translations) of one world pose."""
-        q = np.asarray(world_rotations, dtype=np.float64)
-        x = np.asarray(world_positions, dtype=np.float64)
-        n = len(q)
-        pi = self.pi
-        qp = q[pi]
-        local = (qp[:, :, None] * q[:, None, :]).reshape(n, 16) @ _CONJ_PRODUCT
-        mats = ((qp[:, :, None] * qp[:, None, :]).reshape(n, 16) @ _ROTATION).reshape(n, 3, 3)
-        # rotate(conj(parent), d) = R(parent)^T d, as row vectors d @ R.
-        trans = np.matmul((x - x[pi])[:, None, :], mats)[:, 0]
-        if self.any_root:
-            local[self.root] = q[self.root]
-            trans[self.root] = x[self.root]
-        return local, trans
+        """((J, 4) local rotations, (J, 3) local translations) of one world pose.
+
+        Args:
+            world_rotations: (J, 4) w, x, y, z unit quaternions.
+            world_positions: (J, 3) positions, any unit.
+        """
+        n = self.n_joints
+        buf = self._buf
+        buf[:n, 4:8] = world_rotations
+        buf[:n, 1:4] = world_positions
+        out = self.pose()
+        return out[:, :4], out[:, 4:]
 
 
 def local_from_world(
@@ -279,6 +365,11 @@ class AxesMap:
         self.basis = np.asarray(basis, dtype=np.float64)
         self.scale = float(scale)
         self._m = quat.to_matrix(self.basis).T.copy()  # row vectors: v @ R^T
+        #: (4, 4): the map on (w, x, y, z) rows, ``q @ rotation_matrix``.
+        self.rotation_matrix = np.eye(4)
+        self.rotation_matrix[1:, 1:] = self._m
+        #: (3, 3): the map on position rows, units included, ``p @ position_matrix``.
+        self.position_matrix = self._m * self.scale
 
     def __call__(self, rotations: ArrayLike, positions: ArrayLike) -> tuple[FloatArray, FloatArray]:
         """((..., 4) rotations, (..., 3) positions) in the new axes and units."""
@@ -529,6 +620,7 @@ class BusSink:
         root: ArrayLike | None = None,
         capture_ns: int | None = None,
         now_ns: int | None = None,
+        finite: bool = False,
     ) -> None:
         """Publish one pose of ``subject`` (whose skeleton was published).
 
@@ -538,6 +630,7 @@ class BusSink:
             root: (3,) root translation in metres when ``translations`` is None.
             capture_ns: capture time on the publisher's clock (default: now).
             now_ns: CLOCK_MONOTONIC ns of reception, for staleness (default: now).
+            finite: the caller has checked that every value is finite (the check is skipped).
         """
         st = self._subjects.get(subject)
         if st is None or not st.skeleton_id:
@@ -546,15 +639,19 @@ class BusSink:
         rot = np.asarray(rotations)
         trans = None if translations is None else np.asarray(translations)
         r = trans[0] if trans is not None else root
-        if rot.shape != (st.n_joints, 4) or (trans is not None and trans.shape != (st.n_joints, 3)):
+        n = st.n_joints
+        if rot.shape != (n, 4) or (trans is not None and trans.shape != (n, 3)):
             raise DatagramError(
                 "malformed",
-                f"{subject!r}: pose of {rot.shape[0]} joints for a skeleton of {st.n_joints}",
+                f"{subject!r}: pose of {rot.shape[0]} joints for a skeleton of {n}",
             )
-        # One reduction: a NaN or infinity anywhere makes the sum non-finite.
-        total = float(rot.sum()) + (0.0 if trans is None else float(trans.sum()))
-        if not math.isfinite(total):
-            raise DatagramError("malformed", f"{subject!r}: pose has NaN or infinite values")
+        if not finite:
+            # One reduction each: a NaN or infinity anywhere makes the sum non-finite.
+            total = float(_add_reduce(rot, None))
+            if trans is not None:
+                total += float(_add_reduce(trans, None))
+            if not math.isfinite(total):
+                raise DatagramError("malformed", f"{subject!r}: pose has NaN or infinite values")
         self.publisher.publish_frame(subject, rot, r, translations=trans, capture_ns=capture_ns)
         self.stats.frames += 1
         self._seen(subject, st, now_ns)
