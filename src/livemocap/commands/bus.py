@@ -11,9 +11,29 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
+    from livemocap.bus.protocol import Limits
     from livemocap.bus.security import BusSecurity
 
-__all__ = ["add_security_options", "register", "security_from_args"]
+__all__ = [
+    "LIMIT_OPTIONS",
+    "add_limit_options",
+    "add_security_options",
+    "limits_from_args",
+    "register",
+    "security_from_args",
+]
+
+#: Command-line option -> :class:`~livemocap.bus.protocol.Limits` field, and what it limits.
+LIMIT_OPTIONS = {
+    "--max-message-bytes": ("max_message_bytes", "largest message in bytes"),
+    "--max-subjects": ("max_subjects", "subjects tracked"),
+    "--max-topics": ("max_topics", "topics the broker caches and counts"),
+    "--max-joints": ("max_joints", "nodes per skeleton and frame"),
+    "--max-markers": ("max_markers", "markers per marker set"),
+    "--max-subject-bytes": ("max_subject_bytes", "subject name length in UTF-8 bytes"),
+    "--max-name-bytes": ("max_name_bytes", "joint name / label / host length in characters"),
+    "--max-text-bytes": ("max_text_bytes", "description / error text length in characters"),
+}
 
 
 def add_security_options(p: argparse.ArgumentParser, *, bind: bool, connect: bool) -> None:
@@ -46,6 +66,55 @@ def add_security_options(p: argparse.ArgumentParser, *, bind: bool, connect: boo
         help="allow non-local endpoints without CURVE (logs a warning; anyone who can reach "
         "them can read and inject bus traffic)",
     )
+
+
+def add_limit_options(p: argparse.ArgumentParser, *, broker: bool = False) -> None:
+    """Add the resource-limit options (``--max-joints N``, ...) to ``p``.
+
+    Every option defaults to the protocol's own limit, which is also its ceiling: a value may
+    only lower it. ``broker`` adds ``--max-topics`` and leaves out ``--max-subjects`` (a broker
+    counts topics, not subjects). :func:`limits_from_args` reads them back.
+    """
+    from livemocap.bus.protocol import Limits
+
+    g = p.add_argument_group(
+        "resource limits", "each violation is dropped and counted under its own reason"
+    )
+    fields = Limits.fields()
+    for flag, (name, what) in LIMIT_OPTIONS.items():
+        if (name == "max_topics" and not broker) or (name == "max_subjects" and broker):
+            continue
+        lo, hi, _ = fields[name]
+        default = getattr(Limits(), name)
+        g.add_argument(
+            flag,
+            type=int,
+            default=None,
+            metavar="N",
+            dest=name,
+            help=f"{what} ({lo}-{hi}, default {default})",
+        )
+
+
+def limits_from_args(args: argparse.Namespace) -> Limits:
+    """The :class:`~livemocap.bus.protocol.Limits` the options of ``args`` describe.
+
+    Raises:
+        ConfigError: listing every option out of its range (above its ceiling, say).
+    """
+    from livemocap.bus.protocol import Limits
+    from livemocap.errors import ConfigError
+
+    values = {
+        name: getattr(args, name)
+        for name, _ in LIMIT_OPTIONS.values()
+        if getattr(args, name, None) is not None
+    }
+    problems = Limits.problems(values)
+    if problems:
+        flag = {name: f for f, (name, _) in LIMIT_OPTIONS.items()}
+        raise ConfigError("; ".join(f"{flag[k]}: {v}" for k, v in problems.items()))
+    return Limits(**values)
 
 
 def security_from_args(args: argparse.Namespace) -> BusSecurity:
@@ -99,13 +168,7 @@ def register(sub: Any) -> None:
         metavar="N",
         help="messages queued per consumer before dropping for it (default 10000)",
     )
-    p.add_argument(
-        "--max-message-bytes",
-        type=int,
-        default=None,
-        metavar="N",
-        help="largest accepted message (default 1 MiB)",
-    )
+    add_limit_options(p, broker=True)
     add_security_options(p, bind=True, connect=False)
     p.set_defaults(func=run_bus)
 
@@ -130,16 +193,13 @@ def run_bus(args: argparse.Namespace) -> int:
 
     from livemocap.bus.broker import Broker
     from livemocap.bus.endpoints import DEFAULT_CONSUMER_ENDPOINT, DEFAULT_PRODUCER_ENDPOINT
-    from livemocap.bus.protocol import MAX_MESSAGE_BYTES
     from livemocap.errors import ConfigError
 
     if args.stats_interval <= 0:
         raise ConfigError(f"--stats-interval must be positive, got {args.stats_interval}")
     if args.hwm < 0:
         raise ConfigError(f"--hwm must be >= 0, got {args.hwm}")
-    max_bytes = MAX_MESSAGE_BYTES if args.max_message_bytes is None else args.max_message_bytes
-    if max_bytes < 1024:
-        raise ConfigError(f"--max-message-bytes must be at least 1024, got {max_bytes}")
+    limits = limits_from_args(args)
     stop = threading.Event()
 
     def _stop(signum: int, frame: object) -> None:
@@ -154,7 +214,7 @@ def run_bus(args: argparse.Namespace) -> int:
         security=security_from_args(args),
         stats_interval=args.stats_interval,
         sndhwm=args.hwm,
-        max_message_bytes=max_bytes,
+        limits=limits,
     ) as broker:
         broker.run(stop)
     return 0

@@ -1,4 +1,4 @@
-"""The daemon's TOML configuration: bus, sources, recorders, logging.
+"""The daemon's TOML configuration: bus, resource limits, sources, recorders, logging.
 
 :func:`load_config` reads and validates a file and raises one :class:`ConfigError` listing every
 problem with its key path (``source[2].speed: expected a number from 0.1 to 10, got "fast"``).
@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from livemocap.bus.endpoints import DEFAULT_CONSUMER_ENDPOINT, DEFAULT_PRODUCER_ENDPOINT
+from livemocap.bus.protocol import DEFAULT_LIMITS, MAX_MESSAGE_BYTES, Limits
 from livemocap.errors import ConfigError
 
 __all__ = [
@@ -47,7 +48,8 @@ class BusConfig:
     backend: tuple[str, ...] = (DEFAULT_CONSUMER_ENDPOINT,)
     name: str = "broker"
     stats_interval: float = 1.0
-    max_message_bytes: int = 1 << 20
+    #: Kept for older files; the same as ``[limits] max_message_bytes`` (which wins).
+    max_message_bytes: int = MAX_MESSAGE_BYTES
     hwm: int = 10_000
     insecure: bool = False
     secret_key: Path | None = None
@@ -157,13 +159,19 @@ class RecorderConfig:
 
 @dataclass(frozen=True)
 class Config:
-    """A whole configuration file."""
+    """A whole configuration file.
+
+    ``limits`` (the ``[limits]`` table) are the broker's resource limits
+    (:class:`~livemocap.bus.protocol.Limits`): each violation is dropped and counted under its
+    own reason in the broker's stats.
+    """
 
     path: Path | None
     bus: BusConfig = field(default_factory=BusConfig)
     log_level: str = "INFO"
     sources: tuple[SourceConfig, ...] = ()
     recorders: tuple[RecorderConfig, ...] = ()
+    limits: Limits = DEFAULT_LIMITS
 
 
 class _Check:
@@ -268,7 +276,7 @@ def parse_config(data: dict[str, Any], path: Path | None = None) -> Config:
     """Validate parsed TOML; raises ConfigError listing every problem."""
     c = _Check()
     base = path.parent if path is not None else Path.cwd()
-    c.unknown(data, "", {"bus", "log", "source", "recorder"})
+    c.unknown(data, "", {"bus", "limits", "log", "source", "recorder"})
     b = c.table(data, "", "bus")
     c.unknown(
         b,
@@ -292,7 +300,7 @@ def parse_config(data: dict[str, Any], path: Path | None = None) -> Config:
         backend=_endpoint_list(c, b, "bus.", "backend", (DEFAULT_CONSUMER_ENDPOINT,)),
         name=c.text(b, "bus.", "name", "broker") or "broker",
         stats_interval=c.number(b, "bus.", "stats_interval", 1.0, 0.05, 3600),
-        max_message_bytes=int(c.number(b, "bus.", "max_message_bytes", 1 << 20, 1024, 1 << 30)),
+        max_message_bytes=_bus_max_bytes(c, b),
         hwm=int(c.number(b, "bus.", "hwm", 10_000, 0, 10_000_000)),
         insecure=c.boolean(b, "bus.", "insecure"),
         secret_key=c.path(b, "bus.", "secret_key", base),
@@ -302,6 +310,7 @@ def parse_config(data: dict[str, Any], path: Path | None = None) -> Config:
     )
     if bus.secret_key is not None and bus.authorized_keys is None:
         c.fail("bus.authorized_keys", "required with bus.secret_key (CURVE server)")
+    limits = _limits(c, c.table(data, "", "limits"), bus)
     lg = c.table(data, "", "log")
     c.unknown(lg, "log.", {"level"})
     level = c.text(lg, "log.", "level", "INFO", LOG_LEVELS) or "INFO"
@@ -357,7 +366,32 @@ def parse_config(data: dict[str, Any], path: Path | None = None) -> Config:
     if c.errors:
         where = str(path) if path is not None else "<config>"
         raise ConfigError(f"{where}: {len(c.errors)} error(s):\n  " + "\n  ".join(c.errors))
-    return Config(path, bus, level, tuple(sources), tuple(recorders))
+    return Config(path, bus, level, tuple(sources), tuple(recorders), limits)
+
+
+def _bus_max_bytes(c: _Check, b: dict[str, Any]) -> int:
+    v = b.get("max_message_bytes", MAX_MESSAGE_BYTES)
+    for why in Limits.problems({"max_message_bytes": v}).values():
+        c.fail("bus.max_message_bytes", why)
+        return MAX_MESSAGE_BYTES
+    return int(v)
+
+
+def _limits(c: _Check, t: dict[str, Any], bus: BusConfig) -> Limits:
+    fields = Limits.fields()
+    c.unknown(t, "limits.", set(fields))
+    values = {k: v for k, v in t.items() if k in fields}
+    for k, why in Limits.problems(values).items():
+        c.fail(f"limits.{k}", why)
+        values.pop(k)
+    if bus.max_message_bytes != MAX_MESSAGE_BYTES:  # an older file's [bus] key
+        if "max_message_bytes" in t and t["max_message_bytes"] != bus.max_message_bytes:
+            c.fail("bus.max_message_bytes", "differs from limits.max_message_bytes; keep one")
+        values.setdefault("max_message_bytes", bus.max_message_bytes)
+    try:
+        return Limits(**values)
+    except ConfigError:  # already listed above
+        return DEFAULT_LIMITS
 
 
 def _source(c: _Check, s: dict[str, Any], key: str, base: Path) -> SourceConfig | None:

@@ -223,7 +223,7 @@ class Service:
                 ),
                 stats_interval=bus.stats_interval,
                 sndhwm=bus.hwm,
-                max_message_bytes=bus.max_message_bytes,
+                limits=self.config.limits,
             )
             log.info(
                 "broker: producers on %s, consumers on %s",
@@ -309,7 +309,16 @@ class Service:
             return
         if new.bus != self.config.bus:
             log.warning("reload: [bus] changed; restart the service to apply it")
-        new = Config(new.path, self.config.bus, new.log_level, new.sources, new.recorders)
+        if new.limits != self.config.limits:
+            log.warning("reload: [limits] changed; restart the service to apply it")
+        new = Config(
+            new.path,
+            self.config.bus,
+            new.log_level,
+            new.sources,
+            new.recorders,
+            self.config.limits,
+        )
         logging.getLogger().setLevel(new.log_level)
         wanted = self._wanted(new)
         now = time.monotonic()
