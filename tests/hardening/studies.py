@@ -388,97 +388,192 @@ def garbage(
 def receiver_garbage(
     work: Path,
     *,
-    protocols: tuple[str, ...] = ("mvn", "rokoko", "vmc"),
+    protocols: tuple[str, ...] | None = None,
     count: int = 5000,
     per_second: float = 2000.0,
     seed: int = 0,
+    parallel: int = 1,
     log: Log = print,
 ) -> dict[str, Any]:
-    """Bad datagrams at each UDP receiver port while ``fake-capture`` sends it real ones."""
+    """Bad input at every receiver port (:data:`tests.hardening.receivers.PORTS`) while
+    ``fake-capture`` streams the same BVH file to it; ``count`` bad datagrams (or TCP garbage
+    records) per port, ``parallel`` ports at a time. Reports per port what the receiver
+    dropped, by reason, and the real subjects' rates (at a consumer of the receiver's bus
+    endpoint) before and during."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from tests.hardening.receivers import PORTS
+
     bvh = source_file()
     if bvh is None:
         return {"study": "receiver-garbage", "skipped": "no ../shared/data BVH for fake-capture"}
-    rng = np.random.default_rng(seed)
     work.mkdir(parents=True, exist_ok=True)
-    results: dict[str, Any] = {}
-    for proto in protocols:
-        port = free_port(socket.SOCK_DGRAM)
-        duration = count / per_second + 6.0
-        ingest = subprocess.Popen(
-            livemocap(
-                "ingest",
-                "--protocol",
-                proto,
-                "--port",
-                str(port),
-                "--bind-bus",
-                "--endpoint",
-                f"tcp://127.0.0.1:{free_port()}",
-                "--duration",
-                f"{duration:g}",
-                "--stats",
-            ),
-            stdout=subprocess.PIPE,
-            stderr=open(work / f"ingest-{proto}.log", "wb"),  # noqa: SIM115
+    ports = protocols or PORTS
+
+    def one(k: int) -> dict[str, Any]:
+        r = _receiver_port(work, ports[k], bvh, count, per_second, seed + k)
+        log(json.dumps({ports[k]: r}))
+        return r
+
+    with ThreadPoolExecutor(max(1, parallel)) as pool:
+        results = dict(zip(ports, pool.map(one, range(len(ports))), strict=True))
+    return {"study": "receiver-garbage", "protocols": results}
+
+
+_NATNET_GROUP = "239.255.42.99"
+
+
+def _receiver_port(
+    work: Path, port: str, bvh: Path, count: int, per_second: float, seed: int
+) -> dict[str, Any]:
+    from livemocap.bus.subscriber import LatestSubscriber
+    from tests.hardening.receivers import AxisRelay, datagrams
+    from tests.hardening.sockets import listeners
+
+    proto = port.split("-")[0]
+    rng = np.random.default_rng(seed)
+    bus = f"tcp://127.0.0.1:{free_port()}"
+    p, c = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_DGRAM)
+    ingest_args = ["--protocol", proto, "--bind-bus", "--endpoint", bus, "--stats"]
+    fake_args = ["--protocol", proto, str(bvh), "--loop"]
+    relay: AxisRelay | None = None
+    target: tuple[str, int] | None = ("127.0.0.1", p)
+    if proto == "natnet":
+        # Multicast, so frames come to the data port and replies to the command socket; the
+        # bitstream is given, so no frame waits for the server's version (none is dropped).
+        ingest_args += ["--command-port", str(c), "--multicast", _NATNET_GROUP, "--data-port",
+                        str(p), "--bitstream", "4.1"]  # fmt: skip
+        fake_args += ["--port", str(c), "--multicast", _NATNET_GROUP, "--data-port", str(p)]
+        target = (_NATNET_GROUP, p) if port == "natnet-data" else None  # command: found below
+    elif port == "axis-udp":
+        ingest_args += ["--transport", "udp", "--port", str(p), "--template", str(bvh)]
+        fake_args += ["--transport", "udp", "--port", str(p)]
+    elif proto == "axis":
+        binary = port == "axis-tcp-binary"
+        e = free_port()
+        fake_args += ["--transport", "tcp", "--port", str(e), "--wait-for-client", "30"]
+        fake_args += ["--binary"] if binary else []
+        # About per_second records a second: the file streams 120 frames a second.
+        relay = AxisRelay(
+            e, binary=binary, count=count, per_frame=max(1, round(per_second / 120)), seed=seed
         )
-        time.sleep(2.5)  # interpreter start and bind on a loaded machine
-        fake = subprocess.Popen(
-            livemocap(
-                "fake-capture",
-                "--protocol",
-                proto,
-                str(bvh),
-                "--port",
-                str(port),
-                "--loop",
-                "--duration",
-                f"{duration - 3:g}",
-            ),
-            stdout=subprocess.PIPE,
-            stderr=subprocess.DEVNULL,
+        ingest_args += ["--transport", "tcp", "--server", "127.0.0.1", "--port",
+                        str(relay.port), "--template", str(bvh)]  # fmt: skip
+        target = None
+    else:
+        ingest_args += ["--port", str(p)]
+        fake_args += ["--port", str(p)]
+    err = open(work / f"ingest-{port}.log", "wb")  # noqa: SIM115 (closed below)
+    fake_err = open(work / f"fake-{port}.log", "wb")  # noqa: SIM115
+    procs: list[subprocess.Popen[bytes]] = []
+
+    def start(args: list[str], stderr: Any) -> subprocess.Popen[bytes]:
+        proc = subprocess.Popen(
+            livemocap(*args), stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=stderr
         )
-        time.sleep(1.0)
-        kinds = {"random": 0, "truncated": 0, "oversized": 0, "empty": 0}
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-            t0 = time.monotonic()
-            for k in range(count):
-                c = ("random", "truncated", "oversized", "empty")[k % 4]
-                if c == "random":
-                    data = rng.bytes(int(rng.integers(1, 1400)))
-                elif c == "truncated":
-                    # A real-looking start of each protocol's datagram, cut short.
-                    head = {
-                        "mvn": b"MXTP02",
-                        "rokoko": b'{"version": 3, "scene"',
-                        "vmc": b"#bundle\x00",
-                    }[proto]
-                    data = head[: int(rng.integers(1, len(head) + 1))]
-                elif c == "oversized":
-                    data = rng.bytes(65000)
-                else:
-                    data = b""
-                kinds[c] += 1
-                s.sendto(data, ("127.0.0.1", port))
-                if k % 20 == 19:
-                    time.sleep(max(0.0, t0 + (k + 1) / per_second - time.monotonic()))
-        fake_out, _ = fake.communicate(timeout=duration + 30)
-        ing_out, _ = ingest.communicate(timeout=duration + 30)
+        procs.append(proc)
+        return proc
+
+    sub = LatestSubscriber(bus)
+    result: dict[str, Any] = {"garbage_sent": count}
+    try:
+        server_first = proto == "natnet" or relay is not None
+        if server_first:
+            fake = start(["fake-capture", *fake_args], fake_err)
+            time.sleep(1.5)  # listening before the receiver says hello
+            if relay is not None:
+                relay.start()
+            ingest = start(["ingest", *ingest_args], err)
+        else:
+            ingest = start(["ingest", *ingest_args], err)
+            time.sleep(2.0)  # bound before the first datagram
+            fake = start(["fake-capture", *fake_args], fake_err)
+
+        def counts() -> dict[str, int]:
+            out = {f"{s.subject}/frame": s.frames for s in sub.subjects() if s.frames}
+            out.update({f"{s.subject}/markers": s.marker_frames for s in sub.subjects()
+                        if s.marker_frames})  # fmt: skip
+            return out
+
+        deadline = time.monotonic() + 30
+        while not any(counts().values()):
+            if time.monotonic() > deadline or ingest.poll() is not None:
+                raise RuntimeError(f"{port}: no real frames reached the bus")
+            sub.poll(timeout=0.05)
+        if target is None and relay is None:  # the NatNet command socket, bound to port 0
+            socks = [x for x in listeners([ingest.pid]) if x.proto == "udp"]
+            target = next(("127.0.0.1", x.port) for x in socks if x.address == "127.0.0.1")
+
+        def window(seconds: float) -> dict[str, float]:
+            c0, t0 = counts(), time.monotonic()
+            end = t0 + seconds
+            while time.monotonic() < end:
+                sub.poll(timeout=0.02)
+            c1, dt = counts(), time.monotonic() - t0
+            return {s: (n - c0.get(s, 0)) / dt for s, n in c1.items()}
+
+        before = window(1.5)
+        c0, t0 = counts(), time.monotonic()
+        kinds: dict[str, int] = {}
+        if relay is not None:
+            relay.start_garbage()
+            deadline = time.monotonic() + 60
+            while relay.garbage_sent < count and time.monotonic() < deadline:
+                sub.poll(timeout=0.02)
+            kinds = dict(relay.garbage)
+        else:
+            assert target is not None
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+                if port == "natnet-data":
+                    s.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF,
+                                 socket.inet_aton("127.0.0.1"))  # fmt: skip
+                    s.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
+                for k, (kind, data) in enumerate(datagrams(port, count, rng)):
+                    kinds[kind] = kinds.get(kind, 0) + 1
+                    s.sendto(data, target)
+                    if k % 20 == 19:
+                        sub.poll()
+                        time.sleep(max(0.0, t0 + (k + 1) / per_second - time.monotonic()))
+        end = time.monotonic() + 0.5
+        while time.monotonic() < end:
+            sub.poll(timeout=0.02)
+        c1, dt = counts(), time.monotonic() - t0
+        during = {s: (n - c0.get(s, 0)) / dt for s, n in c1.items()}
+        fake.terminate()
+        fake_out, _ = fake.communicate(timeout=30)
+        time.sleep(0.5)  # the last real frames reach the receiver
+        ingest.terminate()
+        ing_out, _ = ingest.communicate(timeout=30)
         stats = json.loads(ing_out.decode().strip().splitlines()[-1]) if ing_out.strip() else {}
         sent = json.loads(fake_out.decode().strip().splitlines()[-1]) if fake_out.strip() else {}
-        dropped = sum(stats.get("dropped", {}).values())
-        results[proto] = {
-            "garbage_sent": count,
-            "by_kind": kinds,
-            "dropped": stats.get("dropped"),
-            "dropped_total": dropped,
-            "datagrams_read": stats.get("datagrams"),
-            "real_frames_published": stats.get("frames"),
-            "fake_capture": sent,
-            "ingest_rc": ingest.returncode,
-            "fake_rc": fake.returncode,
-        }
-        log(json.dumps({proto: results[proto]}))
-    return {"study": "receiver-garbage", "protocols": results}
+        real = [s for s in before if before[s] > 0]
+        result.update(
+            {
+                "by_kind": kinds,
+                "dropped": stats.get("dropped"),
+                "dropped_total": sum(stats.get("dropped", {}).values()),
+                "datagrams_read": stats.get("datagrams"),
+                "real_frames_published": stats.get("frames"),
+                "fake_capture": sent,
+                "relay": None if relay is None else {"frames": relay.frames, "error": relay.error},
+                "inject_seconds": dt,
+                "rate_before": {s: round(before[s], 1) for s in real},
+                "rate_during": {s: round(during.get(s, 0.0), 1) for s in real},
+                "ingest_rc": ingest.returncode,
+                "fake_rc": fake.returncode,
+            }
+        )
+    finally:
+        sub.close()
+        if relay is not None:
+            relay.stop()
+        for proc in procs:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait(10)
+        err.close()
+        fake_err.close()
+    return result
 
 
 # ---------------------------------------------------------------------------------------- slow

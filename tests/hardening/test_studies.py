@@ -1,5 +1,6 @@
 """The reliability studies of tools/stress.py in seconds: 2 subjects, a few faults, 2000 bad
-messages, a 1 s stall. The long runs and their figures are in docs/reliability.md."""
+messages, 100 bad datagrams at every receiver port, a 1 s stall. The long runs and their
+figures are in docs/reliability.md."""
 
 from __future__ import annotations
 
@@ -7,7 +8,10 @@ from pathlib import Path
 
 import pytest
 
+from tests.conftest import need
 from tests.hardening import studies
+from tests.hardening.receivers import PORTS
+from tests.hardening.stack import source_file
 
 
 @pytest.mark.timeout(120)
@@ -22,6 +26,23 @@ def test_garbage_is_all_counted_and_real_traffic_unharmed(tmp_path: Path) -> Non
     assert lo > 0.8 * 120.0, r["rate_during"]
     assert r["recorded_undecodable"] == 0 and r["recorded_lost"] == 0
     assert r["broker_answered"] and sum(r["broker_rejected"].values()) > 0
+
+
+@pytest.mark.timeout(180)
+def test_garbage_at_every_receiver_port_is_all_counted(tmp_path: Path) -> None:
+    need(source_file() is not None, "needs a BVH file in ../shared/data for fake-capture")
+    r = studies.receiver_garbage(tmp_path, count=100, parallel=4, log=lambda _: None)
+    assert set(r["protocols"]) == set(PORTS)
+    for port, p in r["protocols"].items():
+        assert p["ingest_rc"] == 0 and p["fake_rc"] == 0, (port, p)
+        # Every bad datagram (or TCP garbage record) dropped, each counted once; nothing else.
+        assert p["dropped_total"] == p["garbage_sent"] == 100, (port, p)
+        if p["relay"] is not None:  # every real frame the relay passed on was published
+            assert p["relay"]["frames"] == p["real_frames_published"] > 0, (port, p)
+        elif not port.startswith("natnet"):
+            assert p["fake_capture"]["frames"] == p["real_frames_published"] > 0, (port, p)
+        for subject, before in p["rate_before"].items():
+            assert p["rate_during"][subject] > 0.7 * before, (port, subject, p)
 
 
 @pytest.mark.timeout(180)
