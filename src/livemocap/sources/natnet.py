@@ -28,6 +28,7 @@ local rotations and translations, metres, Y up (``up_axis="z"`` converts a Z-up 
 from __future__ import annotations
 
 import logging
+import math
 import socket
 import struct
 import time
@@ -97,6 +98,11 @@ _MAX_NAME = 256
 NatNetVersion = tuple[int, int]
 I32 = struct.Struct("<i")
 _unpack_i32 = I32.unpack_from
+_I2 = struct.Struct("<ii")
+# After the labelled markers and force plates/devices: timecode, subframe, timestamp, the three
+# camera timestamps (3.0+), the precision timestamp (4.1+), params.
+_TAIL_30 = struct.Struct("<IIdQQQh")
+_TAIL_41 = struct.Struct("<IIdQQQIIh")
 _HEADER = struct.Struct("<HH")
 _F3 = struct.Struct("<3f")
 _F4 = struct.Struct("<4f")
@@ -201,22 +207,45 @@ class ModelDefinitions:
 
 @dataclass(slots=True)
 class RigidBodies:
-    """Rigid bodies (or a skeleton's bones) of one frame, as arrays.
+    """Rigid bodies (or a skeleton's bones) of one frame: views of the packet's records.
 
     Attributes:
-        raw_ids: (N,) int32 ids as streamed (for bones: ``skeleton id << 16 | bone id``).
-        positions: (N, 3) float32 positions, metres.
-        rotations: (N, 4) float32 orientations as sent: x, y, z, w.
-        errors: (N,) float32 mean marker error, metres.
-        params: (N,) int16 flags; bit 0: tracked in this frame (see :attr:`valid`).
+        records: (N,) records as streamed (id, position, orientation x y z w, error, params).
+        bones: True for a skeleton's bones (ids are ``skeleton id << 16 | bone id``).
     """
 
-    raw_ids: NDArray[np.int32]
-    positions: NDArray[np.float32]
-    rotations: NDArray[np.float32]
-    errors: NDArray[np.float32]
-    params: NDArray[np.int16]
+    records: NDArray[np.void]
     bones: bool = False
+
+    @property
+    def raw_ids(self) -> NDArray[np.int32]:
+        """(N,) int32 ids as streamed (for bones: ``skeleton id << 16 | bone id``)."""
+        out: NDArray[np.int32] = self.records["id"]
+        return out
+
+    @property
+    def positions(self) -> NDArray[np.float32]:
+        """(N, 3) float32 positions, metres."""
+        out: NDArray[np.float32] = self.records["pos"]
+        return out
+
+    @property
+    def rotations(self) -> NDArray[np.float32]:
+        """(N, 4) float32 orientations as sent: x, y, z, w."""
+        out: NDArray[np.float32] = self.records["rot"]
+        return out
+
+    @property
+    def errors(self) -> NDArray[np.float32]:
+        """(N,) float32 mean marker error, metres."""
+        out: NDArray[np.float32] = self.records["err"]
+        return out
+
+    @property
+    def params(self) -> NDArray[np.int16]:
+        """(N,) int16 flags; bit 0: tracked in this frame (see :attr:`valid`)."""
+        out: NDArray[np.int16] = self.records["params"]
+        return out
 
     @property
     def ids(self) -> NDArray[np.int32]:
@@ -298,7 +327,8 @@ class FrameOfData:
         marker_sets: (name, (N, 3) float32 positions in metres) per marker set.
         unlabeled: (N, 3) float32 legacy "other" marker positions.
         rigid_bodies: the rigid bodies.
-        skeletons: the skeletons.
+        skeleton_list: the skeletons, or None when they are all in :attr:`skeleton_block`
+            (see :attr:`skeletons` for either).
         labeled: the labelled markers.
         timecode, timecode_sub: SMPTE timecode (packed hh:mm:ss:ff) and subframe.
         timestamp: seconds since the start of capture.
@@ -307,13 +337,18 @@ class FrameOfData:
         params: frame flags; bit 0 recording, bit 1 tracked models changed.
         assets: number of assets (NatNet 4.1+).
         force_plates, devices: numbers of force plates and devices (data not decoded).
+        skeleton_block: (S, B) bone records of all S skeletons when every skeleton has the same
+            number of bones B (the common case: one view of the packet, no per-skeleton
+            objects), else None.
+        skeleton_ids: (S,) the skeleton ids of :attr:`skeleton_block`.
+        skeleton_floats: (S, B, 7) float32 view of the same bones' ``x y z qx qy qz qw``.
     """
 
     frame_number: int
     marker_sets: list[tuple[str, NDArray[np.float32]]]
     unlabeled: NDArray[np.float32]
     rigid_bodies: RigidBodies
-    skeletons: list[SkeletonData]
+    skeleton_list: list[SkeletonData] | None
     labeled: LabeledMarkers
     timecode: int = 0
     timecode_sub: int = 0
@@ -327,6 +362,21 @@ class FrameOfData:
     assets: int = 0
     force_plates: int = 0
     devices: int = 0
+    skeleton_block: NDArray[np.void] | None = None
+    skeleton_ids: tuple[int, ...] = ()
+    skeleton_floats: NDArray[np.float32] | None = None
+
+    @property
+    def skeletons(self) -> list[SkeletonData]:
+        """The skeletons in stream order."""
+        if self.skeleton_list is None:
+            block = self.skeleton_block
+            assert block is not None
+            self.skeleton_list = [
+                SkeletonData(sk_id, RigidBodies(block[k], True))
+                for k, sk_id in enumerate(self.skeleton_ids)
+            ]
+        return self.skeleton_list
 
     @property
     def recording(self) -> bool:
@@ -403,6 +453,24 @@ class _Reader:
             return self.data[p:end].decode("utf-8")
         except UnicodeDecodeError:
             raise DatagramError("malformed", f"{what} is not UTF-8", offset=p) from None
+
+    def block(self, sized: bool, what: str) -> tuple[int, int]:
+        """A frame block's ``count`` (and, 4.1+, ``size``): (count, end position or -1)."""
+        p = self.pos
+        if not sized:
+            return self.count(f"{what} count"), -1
+        if p + 8 > self.end:
+            self.count(f"{what} count")  # the error names the field that ran out
+            self.i32(f"{what} size")
+        n, size = _I2.unpack_from(self.data, p)
+        if not 0 <= n <= MAX_COUNT:
+            raise DatagramError(
+                "malformed", f"{what} count is {n}, expected 0-{MAX_COUNT}", offset=p
+            )
+        self.pos = p + 8
+        if size < 0 or p + 8 + size > self.end:
+            raise DatagramError("truncated", f"{what} size claims {size} bytes", offset=p + 4)
+        return n, p + 8 + size
 
     def sized_block(self, version: NatNetVersion, what: str) -> int:
         """Read a 4.1+ block size field; returns the position the block must end at (-1 if none)."""
@@ -552,12 +620,51 @@ def decode_model_definitions(payload: bytes, version: NatNetVersion) -> ModelDef
     return defs
 
 
-def _rigid_bodies(r: _Reader, n: int, version: NatNetVersion, what: str) -> RigidBodies:
-    rec = r.records(_RB_DTYPE, n, what)
-    return RigidBodies(rec["id"], rec["pos"], rec["rot"], rec["err"], rec["params"])
+def _rigid_bodies(r: _Reader, n: int, what: str) -> RigidBodies:
+    return RigidBodies(r.records(_RB_DTYPE, n, what) if n else _NO_RECORDS)
 
 
 _EMPTY_F3 = np.zeros((0, 3), np.float32)
+
+
+def _uniform_skeletons(
+    r: _Reader, n: int, end: int
+) -> tuple[NDArray[np.void], NDArray[np.float32], tuple[int, ...]]:
+    """The skeleton block as one (S, B) view when all S skeletons have B bones, its floats as
+    an (S, B, 7) view, and the skeleton ids; empty ids when the layout is not that.
+
+    Each skeleton is ``int32 id, int32 B`` and B 38-byte records, so equal counts make the
+    block a regular array. Returns an empty tuple of ids when the layout is not that (the
+    general walk then reads it, with its errors).
+    """
+    data = r.data
+    p = r.pos
+    limit = r.end if end < 0 else end
+    if p + 8 > limit:
+        return _NO_BLOCK, _NO_FLOATS, ()
+    first, bones = _I2.unpack_from(data, p)
+    stride = 8 + 38 * bones
+    if not 0 < bones <= MAX_COUNT or p + n * stride > limit:
+        return _NO_BLOCK, _NO_FLOATS, ()
+    ids = [first]
+    for k in range(1, n):
+        sk_id, count = _I2.unpack_from(data, p + k * stride)
+        if count != bones:
+            return _NO_BLOCK, _NO_FLOATS, ()
+        ids.append(sk_id)
+    block = np.ndarray((n, bones), _RB_DTYPE, data, p + 8, (stride, 38))
+    floats = np.ndarray((n, bones, 7), _LE_F4, data, p + 12, (stride, 38, 4))
+    r.pos = p + n * stride
+    return block, floats, tuple(ids)
+
+
+_LE_F4 = np.dtype("<f4")
+_NO_BLOCK = np.zeros((0, 0), _RB_DTYPE)
+_NO_FLOATS = np.zeros((0, 0, 7), _LE_F4)
+_NO_RECORDS = np.zeros(0, _RB_DTYPE)
+_NO_MARKERS = np.zeros(0, _LM_DTYPE)
+for _empty in (_NO_BLOCK, _NO_FLOATS, _NO_RECORDS, _NO_MARKERS):
+    _empty.flags.writeable = False  # shared by every frame, like the packet views
 
 
 def decode_frame(payload: bytes, version: NatNetVersion) -> FrameOfData:
@@ -570,73 +677,82 @@ def decode_frame(payload: bytes, version: NatNetVersion) -> FrameOfData:
             ``malformed`` where the payload breaks the layout, ``oversized`` for trailing bytes.
     """
     _check_version(version)
+    sized = version >= (4, 1)
     r = _Reader(payload)
     frame_number = r.i32("frame number")
 
-    n = r.count("marker set count")
-    end = r.sized_block(version, "marker sets")
+    n, end = r.block(sized, "marker set")
     marker_sets = []
     for _ in range(n):
         name = r.string("marker set name")
         m = r.count("marker count")
         marker_sets.append((name, r.floats(3 * m, "marker positions").reshape(m, 3)))
-    r.check_block(end, "marker sets")
+    if r.pos != end >= 0:
+        r.check_block(end, "marker sets")
 
-    n = r.count("unlabelled marker count")
-    end = r.sized_block(version, "unlabelled markers")
-    unlabeled = r.floats(3 * n, "unlabelled markers").reshape(n, 3)
-    r.check_block(end, "unlabelled markers")
+    n, end = r.block(sized, "unlabelled marker")
+    unlabeled = r.floats(3 * n, "unlabelled markers").reshape(n, 3) if n else _EMPTY_F3
+    if r.pos != end >= 0:
+        r.check_block(end, "unlabelled markers")
 
-    n = r.count("rigid body count")
-    end = r.sized_block(version, "rigid bodies")
-    bodies = _rigid_bodies(r, n, version, "rigid bodies")
-    r.check_block(end, "rigid bodies")
+    n, end = r.block(sized, "rigid body")
+    bodies = _rigid_bodies(r, n, "rigid bodies")
+    if r.pos != end >= 0:
+        r.check_block(end, "rigid bodies")
 
-    n = r.count("skeleton count")
-    end = r.sized_block(version, "skeletons")
-    skeletons = []
-    for _ in range(n):
-        sk_id = r.i32("skeleton id")
-        bones = _rigid_bodies(r, r.count("bone count"), version, "skeleton bones")
-        bones.bones = True  # ids are streamed as skeleton id << 16 | bone id
-        skeletons.append(SkeletonData(sk_id, bones))
-    r.check_block(end, "skeletons")
+    n, end = r.block(sized, "skeleton")
+    skeletons: list[SkeletonData] | None = None
+    block, floats, block_ids = _uniform_skeletons(r, n, end) if n else (_NO_BLOCK, _NO_FLOATS, ())
+    if not block_ids:
+        skeletons = []
+        for _ in range(n):
+            sk_id = r.i32("skeleton id")
+            bones = _rigid_bodies(r, r.count("bone count"), "skeleton bones")
+            bones.bones = True  # ids are streamed as skeleton id << 16 | bone id
+            skeletons.append(SkeletonData(sk_id, bones))
+    if r.pos != end >= 0:
+        r.check_block(end, "skeletons")
 
     n_assets = 0
-    if version >= (4, 1):
-        n_assets = r.count("asset count")
-        end = r.sized_block(version, "assets")
+    if sized:
+        n_assets, end = r.block(sized, "asset")
         for _ in range(n_assets):
             r.i32("asset id")
             r.need(38 * r.count("asset rigid body count"), "asset rigid bodies")
             r.need(30 * r.count("asset marker count"), "asset markers")
         r.check_block(end, "assets")
 
-    n = r.count("labelled marker count")
-    end = r.sized_block(version, "labelled markers")
-    labeled = LabeledMarkers(r.records(_LM_DTYPE, n, "labelled markers"))
-    r.check_block(end, "labelled markers")
+    n, end = r.block(sized, "labelled marker")
+    labeled = LabeledMarkers(r.records(_LM_DTYPE, n, "labelled markers") if n else _NO_MARKERS)
+    if r.pos != end >= 0:
+        r.check_block(end, "labelled markers")
 
     counts = []
     for what in ("force plate", "device"):
-        n = r.count(f"{what} count")
-        end = r.sized_block(version, f"{what}s")
+        n, end = r.block(sized, what)
         for _ in range(n):
             r.i32(f"{what} id")
             for _ in range(r.count(f"{what} channel count")):
                 r.need(4 * r.count(f"{what} channel frame count"), f"{what} channel data")
-        r.check_block(end, f"{what}s")
+        if r.pos != end >= 0:
+            r.check_block(end, f"{what}s")
         counts.append(n)
 
-    tc, tc_sub = struct.unpack_from("<II", payload, r.need(8, "timecode"))
-    (timestamp,) = struct.unpack_from("<d", payload, r.need(8, "timestamp"))
-    mid = rec = tx = 0
-    if version >= (3, 0):
+    tail = _TAIL_41 if sized else _TAIL_30
+    if r.pos + tail.size <= r.end:
+        vals = tail.unpack_from(payload, r.pos)
+        r.pos += tail.size
+        tc, tc_sub, timestamp, mid, rec, tx = vals[:6]
+        psec, pfrac = vals[6:8] if sized else (0, 0)
+        params = vals[-1]
+    else:  # name the field that is cut short
+        tc, tc_sub = struct.unpack_from("<II", payload, r.need(8, "timecode"))
+        (timestamp,) = struct.unpack_from("<d", payload, r.need(8, "timestamp"))
         mid, rec, tx = struct.unpack_from("<QQQ", payload, r.need(24, "camera timestamps"))
-    psec = pfrac = 0
-    if version >= (4, 1):
-        psec, pfrac = struct.unpack_from("<II", payload, r.need(8, "precision timestamp"))
-    (params,) = struct.unpack_from("<h", payload, r.need(2, "frame params"))
+        psec = pfrac = 0
+        if sized:
+            psec, pfrac = struct.unpack_from("<II", payload, r.need(8, "precision timestamp"))
+        (params,) = struct.unpack_from("<h", payload, r.need(2, "frame params"))
     left = r.end - r.pos
     # The SDK samples read a 4-byte end-of-data tag (0) after the params; accept it or none.
     if left == 4:
@@ -664,6 +780,9 @@ def decode_frame(payload: bytes, version: NatNetVersion) -> FrameOfData:
         n_assets,
         counts[0],
         counts[1],
+        block if block_ids else None,
+        block_ids,
+        floats if block_ids else None,
     )
 
 
@@ -689,7 +808,20 @@ class _SkeletonMap:
         self.streamed_bytes = streamed.astype(np.int32).tobytes()
 
 
+@dataclass(slots=True)
+class _BlockPlan:
+    subjects: tuple[str, ...]  # subject of each skeleton of the block
+    streamed: bytes  # every bone id as streamed, skeleton after skeleton
+    to_local: WorldToLocal | None  # global skeleton space: all skeletons' bones at once
+
+
+_MAX_PLANS = 64
+_add_reduce = np.add.reduce
 _WXYZ = np.array([3, 0, 1, 2])
+# A bone record's floats are x y z qx qy qz qw; the bus wants w x y z then x y z.
+_WXYZ_XYZ = np.array([6, 3, 4, 5, 0, 1, 2])
+# From that order to WorldToLocal.buffer's columns 1-7: x y z, w x y z.
+_BUFFER_ORDER = np.array([4, 5, 6, 0, 1, 2, 3])
 _ROOT_CHANNELS = ("Xposition", "Yposition", "Zposition", "Zrotation", "Xrotation", "Yrotation")
 
 
@@ -769,6 +901,9 @@ class NatNetReceiver(Receiver):
     """
 
     protocol = "natnet"
+    #: Publish uniform skeleton blocks with :meth:`_publish_block` (False: every skeleton takes
+    #: the general path; the tests compare the two).
+    fast = True
 
     def __init__(
         self,
@@ -812,6 +947,7 @@ class NatNetReceiver(Receiver):
             )
             self.add_socket(self.data_sock)
         self._skeletons: dict[int, _SkeletonMap] = {}
+        self._plans: dict[tuple[tuple[int, ...], int], _BlockPlan | None] = {}
         self._rigid: dict[int, tuple[str, Skeleton]] = {}
         self._marker_labels: dict[str, tuple[str, ...]] = {}
         self._rb_names: dict[int, str] = {}
@@ -926,6 +1062,7 @@ class NatNetReceiver(Receiver):
             )
             self.sink.skeleton(subject, sk, rate=self._rate, description=self._describe(sd.name))
         self._skeletons = skeletons
+        self._plans.clear()
         bone_names = {b.name for sd in defs.skeletons for b in sd.bones}
         self._rigid = {}
         for rb in defs.rigid_bodies:
@@ -959,8 +1096,13 @@ class NatNetReceiver(Receiver):
         if self.definitions is None:
             return
         capture = time.time_ns()
-        for skd in frame.skeletons:
-            self._publish_skeleton(skd, capture, now)
+        if not (
+            self.fast
+            and frame.skeleton_block is not None
+            and self._publish_block(frame, capture, now)
+        ):
+            for skd in frame.skeletons:
+                self._publish_skeleton(skd, capture, now)
         if self.publish_rigid_bodies:
             self._publish_rigid_bodies(frame.rigid_bodies, capture, now)
         if self.publish_markers:
@@ -973,6 +1115,63 @@ class NatNetReceiver(Receiver):
             rate = (frame.frame_number - last[0]) / (frame.timestamp - last[1])
             if 1.0 <= rate <= 100_000.0:
                 self._rate = round(rate, 3)
+
+    def _block_plan(self, ids: tuple[int, ...], bones: int) -> _BlockPlan | None:
+        """How to publish a uniform skeleton block with skeletons ``ids`` (None: no fast way)."""
+        key = (ids, bones)
+        if key in self._plans:
+            return self._plans[key]
+        maps = [self._skeletons.get(i) for i in ids]
+        plan = None
+        if all(m is not None and m.identity and len(m.bone_ids) == bones for m in maps):
+            ok = [m for m in maps if m is not None]
+            to_local = None
+            if self.skeleton_space == "global":
+                parents = [
+                    np.where(m.skeleton.parents >= 0, m.skeleton.parents + k * bones, -1)
+                    for k, m in enumerate(ok)
+                ]
+                ax = self.axes
+                to_local = WorldToLocal(
+                    np.concatenate(parents),
+                    rotation_map=None if ax is None else ax.rotation_matrix,
+                    position_map=None if ax is None else ax.position_matrix,
+                )
+            plan = _BlockPlan(
+                tuple(m.subject for m in ok), b"".join(m.streamed_bytes for m in ok), to_local
+            )
+        if len(self._plans) >= _MAX_PLANS:
+            self._plans.clear()
+        self._plans[key] = plan
+        return plan
+
+    def _publish_block(self, frame: FrameOfData, capture: int, now: int) -> bool:
+        """Publish every skeleton of a uniform (S, B) block with a few array operations.
+
+        The common case: the skeletons are the described ones, their bones streamed in
+        description order. Returns False without publishing anything otherwise (or when a
+        value is not finite), and the general per-skeleton path handles the frame.
+        """
+        block, floats = frame.skeleton_block, frame.skeleton_floats
+        assert block is not None and floats is not None
+        n, bones = block.shape
+        plan = self._block_plan(frame.skeleton_ids, bones)
+        if plan is None or block["id"].tobytes() != plan.streamed:
+            return False
+        total = n * bones
+        # The bones' floats (x y z, qx qy qz qw) in one strided view, reordered to w x y z and
+        # x y z by one gather.
+        out: NDArray[np.floating] = floats[..., _WXYZ_XYZ]
+        if plan.to_local is not None:
+            plan.to_local.buffer[:total, 1:] = out.reshape(total, 7)[:, _BUFFER_ORDER]
+            out = plan.to_local.pose().reshape(n, bones, 7)
+        elif self.axes is not None:
+            rot, pos = self.axes(out[..., :4], out[..., 4:])
+            out = np.concatenate([rot, pos], axis=2)
+        if not math.isfinite(float(_add_reduce(out, None))):
+            return False  # the general path publishes the good skeletons and drops the rest
+        self.sink.frames(plan.subjects, out[..., :4], out[..., 4:], capture_ns=capture, now_ns=now)
+        return True
 
     def _publish_skeleton(self, skd: SkeletonData, capture: int, now: int) -> None:
         m = self._skeletons.get(skd.id)

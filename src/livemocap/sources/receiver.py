@@ -656,6 +656,49 @@ class BusSink:
         self.stats.frames += 1
         self._seen(subject, st, now_ns)
 
+    def frames(
+        self,
+        subjects: Sequence[str],
+        rotations: NDArray[np.floating],
+        translations: NDArray[np.floating],
+        *,
+        capture_ns: int | None = None,
+        now_ns: int | None = None,
+    ) -> None:
+        """Publish one pose for each of ``subjects``, values checked finite by the caller.
+
+        The same as :meth:`frame` with ``finite=True`` per subject (a receiver that decodes
+        several subjects of one datagram at once checks them all with one reduction); all
+        subjects are checked before any is published.
+
+        Args:
+            subjects: S subjects, each with a published skeleton of J nodes.
+            rotations: (S, J, 4) local rotations, w, x, y, z.
+            translations: (S, J, 3) local translations in metres.
+        """
+        n = rotations.shape[1]
+        states = []
+        for subject in subjects:
+            st = self._subjects.get(subject)
+            if st is None or not st.skeleton_id:
+                raise SourceError(f"no skeleton was published for {subject!r} before its frame")
+            if st.n_joints != n or rotations.shape[2:] != (4,) or translations.shape[1:] != (n, 3):
+                raise DatagramError(
+                    "malformed", f"{subject!r}: pose of {n} joints for a skeleton of {st.n_joints}"
+                )
+            states.append(st)
+        publish = self.publisher.publish_frame
+        for k, subject in enumerate(subjects):
+            trans = translations[k]
+            publish(subject, rotations[k], trans[0], translations=trans, capture_ns=capture_ns)
+        self.stats.frames += len(states)
+        now = time.monotonic_ns() if now_ns is None else now_ns
+        for subject, st in zip(subjects, states, strict=True):
+            if st.stale:
+                self._seen(subject, st, now)
+            else:
+                st.last_ns = now
+
     def markers(
         self,
         subject: str,
