@@ -307,6 +307,7 @@ def garbage(
     subjects: int = 8,
     rate: float = 240.0,
     oversized: int = 10,
+    over_ceiling: int = 3,
     seed: int = 0,
     renderer: bool = False,
     log: Log = print,
@@ -314,7 +315,7 @@ def garbage(
     """Inject ``count`` bad messages on the bus while real traffic flows; check the counts."""
     import zmq
 
-    from livemocap.bus.protocol import MAX_MESSAGE_BYTES
+    from livemocap.bus.protocol import MAX_MESSAGE_BYTES, SOCKET_MAX_MESSAGE_BYTES
     from livemocap.bus.subscriber import fetch_stats
     from tests.hardening.garbage import bad_messages
 
@@ -341,7 +342,8 @@ def garbage(
         inject_s = time.monotonic() - t0
         time.sleep(1.5)  # let the last ones arrive
         during = st.probe.window()
-        # Over the size cap: the broker's ZMQ_MAXMSGSIZE drops the sender's connection.
+        # Over the 1 MiB limit, under the sockets' 4 MiB ceiling: forwarded by the broker's
+        # proxy, dropped and counted as "size" by every consumer, one by one.
         big = ctx.socket(zmq.PUB)
         big.linger = 0
         big.connect(st.front)
@@ -350,6 +352,17 @@ def garbage(
             big.send(b"lm/frame/s0/" + bytes(MAX_MESSAGE_BYTES + 1))
         time.sleep(1.0)
         after = st.probe.window()
+        # Over the ceiling: libzmq at the broker's frontend discards it (and what follows it on
+        # that connection for a moment); it never reaches a consumer.
+        huge = ctx.socket(zmq.PUB)
+        huge.linger = 0
+        huge.connect(st.front)
+        time.sleep(0.5)
+        for _ in range(over_ceiling):
+            huge.send(b"lm/frame/s0/" + bytes(SOCKET_MAX_MESSAGE_BYTES + 1))
+        time.sleep(1.0)
+        after_ceiling = st.probe.window()
+        huge.close()
         big.close()
         pub.close()
         ctx.term()
@@ -377,6 +390,10 @@ def garbage(
         "oversized_sent": oversized,
         "oversized_counted": after.rejected + after.ignored,
         "rate_after_oversized": rates(after),
+        "over_ceiling_sent": over_ceiling,
+        "over_ceiling_counted_by_probe": after_ceiling.rejected + after_ceiling.ignored,
+        "probe_dropped_connections": st.probe.sub.stats.dropped_connections,
+        "rate_after_over_ceiling": rates(after_ceiling),
         "broker_rejected": None if stats is None else stats.rejected,
         "broker_answered": stats is not None,
         "alive": alive,

@@ -17,11 +17,16 @@ from tests.hardening.stack import source_file
 @pytest.mark.timeout(120)
 def test_garbage_is_all_counted_and_real_traffic_unharmed(tmp_path: Path) -> None:
     r = studies.garbage(tmp_path, count=2100, per_second=2000, subjects=2, rate=120.0,
-                        oversized=2, log=lambda _: None)  # fmt: skip
+                        oversized=2, over_ceiling=1, log=lambda _: None)  # fmt: skip
     assert all(r["alive"].values()), r["alive"]
     assert r["counted_by_probe"] == r["sent"] == 2100, r
     assert r["probe_ignored"] == r["by_category"]["unknown-kind"]
-    assert r["oversized_counted"] == 0  # never forwarded: the broker's size cap
+    # Over the limit, under the sockets' ceiling: each one counted as "size" by the consumer...
+    assert r["oversized_counted"] == 2 and r["probe_rejected_by_reason"]["size"] == 2, r
+    assert r["broker_rejected"]["size"] == 2  # ...and by the broker's counting tap
+    # Over the ceiling: never forwarded, so nothing downstream to count; the bus goes on.
+    assert r["over_ceiling_counted_by_probe"] == 0
+    assert min(r["rate_after_over_ceiling"]) > 0.8 * 120.0, r
     lo, _ = r["rate_during"]
     assert lo > 0.8 * 120.0, r["rate_during"]
     assert r["recorded_undecodable"] == 0 and r["recorded_lost"] == 0
