@@ -151,7 +151,8 @@ def test_new_proportions_replace_the_skeleton_after_a_pause(clip) -> None:  # ty
         with running(rx):
             with RokokoStreamer(clip, port=rx.port, speed=10, subjects=("alice",)) as em:
                 em.run(max_frames=30)
-            bp.drain(5.0, until=lambda g: any(s.stale for s in g.stale))
+            # The subscriber and the receiver's sink time the silence separately: wait for both.
+            bp.drain(5.0, until=lambda g: any(s.stale for s in g.stale) and sink.is_stale("alice"))
             with RokokoStreamer(taller, port=rx.port, speed=10, subjects=("alice",)) as em2:
                 em2.run(max_frames=30)
             got = bp.drain(5.0, until=lambda g: len(g.frames) >= 60)

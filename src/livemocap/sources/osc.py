@@ -26,6 +26,7 @@ __all__ = [
     "decode_packet_split",
     "encode_bundle",
     "encode_message",
+    "float_layout",
 ]
 
 OscArg = int | float | str | bytes | bool | None
@@ -260,6 +261,66 @@ def decode_packet_split(
 
 
 _unpack_size = struct.Struct(">i").unpack_from
+
+_ARG_BYTES = {
+    "i": 4,
+    "c": 4,
+    "r": 4,
+    "m": 4,
+    "h": 8,
+    "d": 8,
+    "t": 8,
+    "T": 0,
+    "F": 0,
+    "N": 0,
+    "I": 0,
+}
+
+
+def float_layout(data: bytes) -> list[tuple[str, list[int]]] | None:
+    """Where the float32 arguments of a bundle of messages are, for packets that repeat it.
+
+    A stream sends the same bundle over and over with new float values: same addresses, type
+    tags, strings and sizes. For such a bundle this returns, per message in order, its address
+    and the 4-byte word index (``offset // 4``) of each ``f`` argument; every other word of the
+    packet (sizes, addresses, tags, strings, ints; the bundle's time tag excepted: words 2 and
+    3) is the same in a packet of the same layout. None for anything else (a single message,
+    nested bundles, arrays, blobs).
+
+    ``data`` must be a packet :func:`decode_packet` accepts (this reads it without checks).
+    """
+    if len(data) % 4 or not data.startswith(_BUNDLE):
+        return None
+    out: list[tuple[str, list[int]]] = []
+    pos = 16
+    end = len(data)
+    while pos < end:
+        (n,) = _unpack_size(data, pos)
+        pos += 4
+        stop = pos + n
+        if data.startswith(_BUNDLE, pos):
+            return None
+        nul = data.index(b"\0", pos, stop)
+        address = data[pos:nul].decode("utf-8")
+        p = (nul + 4) & ~3
+        floats: list[int] = []
+        if p < stop:
+            nul = data.index(b"\0", p, stop)
+            tags = data[p + 1 : nul].decode("ascii", "replace")
+            p = (nul + 4) & ~3
+            for t in tags:
+                if t == "f":
+                    floats.append(p // 4)
+                    p += 4
+                elif t in "sS":
+                    p = (data.index(b"\0", p, stop) + 4) & ~3
+                elif t in _ARG_BYTES:
+                    p += _ARG_BYTES[t]
+                else:
+                    return None
+        out.append((address, floats))
+        pos = stop
+    return out
 
 
 def _pad_string(s: str) -> bytes:

@@ -25,6 +25,7 @@ from __future__ import annotations
 import importlib
 import json
 import logging
+import math
 import socket
 import time
 from collections.abc import Callable
@@ -38,11 +39,12 @@ from numpy.typing import NDArray
 
 from livemocap.model import Skeleton
 from livemocap.sources.receiver import (
+    MIRROR_Z_POSITION,
+    MIRROR_Z_ROTATION,
     BusSink,
     DatagramError,
     Receiver,
     WorldToLocal,
-    mirror_z,
     open_udp,
     subject_name,
 )
@@ -188,6 +190,34 @@ def decode_packet(data: bytes) -> tuple[float, float, list[RokokoActor]]:
         DatagramError: ``malformed`` (not JSON, wrong shapes), ``version`` (not 3 or 4),
             ``unsupported`` (LZ4 without the lz4 package).
     """
+    fps, ts, actors, _table = _decode(data)
+    return fps, ts, actors
+
+
+# Joint names in tree order and their getter, by the body's keys as sent (a stream sends the
+# same keys in the same order every frame: one tuple and one lookup per actor).
+_BODY_LAYOUTS: dict[tuple[str, ...], tuple[tuple[str, ...], Callable[[Any], Any]]] = {}
+_MAX_LAYOUTS = 64
+_NO_JOINTS = np.zeros((0, 7))
+
+
+def _body_layout(body: dict[str, Any]) -> tuple[tuple[str, ...], Callable[[Any], Any]]:
+    keys = tuple(body)
+    hit = _BODY_LAYOUTS.get(keys)
+    if hit is None:
+        joints = tuple(sorted((j for j in keys if j in _ORDER), key=_ORDER.__getitem__))
+        getter: Callable[[Any], Any] = (
+            _joint_getter(joints) if len(joints) > 1 else (lambda b: (b[joints[0]],))
+        )
+        hit = (joints, getter)
+        if joints and len(_BODY_LAYOUTS) < _MAX_LAYOUTS:
+            _BODY_LAYOUTS[keys] = hit
+    return hit
+
+
+def _decode(data: bytes) -> tuple[float, float, list[RokokoActor], NDArray[np.float64]]:
+    """:func:`decode_packet`, plus every actor's joints as one (N, 7) table (``x y z`` and
+    ``w x y z`` per joint, actor after actor; the actors' arrays are views of it)."""
     if data[:4] == _LZ4_MAGIC:
         data = _lz4_decompress(data)
     if data[:1] not in (b"{", b" ", b"\n", b"\r", b"\t"):
@@ -209,7 +239,10 @@ def decode_packet(data: bytes) -> tuple[float, float, list[RokokoActor]]:
     actors_raw = scene.get("actors", [])
     if type(actors_raw) is not list:
         raise DatagramError("malformed", "scene.actors must be a list")
-    actors = []
+    found: list[tuple[str, tuple[str, ...], tuple[float, float], int]] = []
+    # Every actor's numbers in one list: one type check and one conversion per datagram.
+    vals: list[Any] = []
+    add = vals.extend
     for a in actors_raw:
         if type(a) is not dict:
             raise DatagramError("malformed", "an actor must be an object")
@@ -222,38 +255,63 @@ def decode_packet(data: bytes) -> tuple[float, float, list[RokokoActor]]:
         name = a.get("name")
         if type(name) is not str:
             raise DatagramError("malformed", "actor name must be a string")
-        joints = tuple(sorted((j for j in body if j in _ORDER), key=_ORDER.__getitem__))
+        joints, getter = _body_layout(body)
         if "hip" not in joints:
             raise DatagramError("malformed", f"actor {name!r} has no hip joint")
+        start = len(vals)
         try:
-            vals: list[Any] = []
-            add = vals.extend
-            for jd in _joint_getter(joints)(body) if len(joints) > 1 else (body["hip"],):
+            for jd in getter(body):
                 add(_POS_XYZ(jd["position"]))
                 add(_ROT_WXYZ(jd["rotation"]))
         except (KeyError, TypeError):
-            vals = []
-        # numpy would quietly parse "1.5" or True: only JSON numbers are numbers here.
-        if len(vals) != 7 * len(joints) or not set(map(type, vals)) <= _NUMBER_TYPES:
+            del vals[start:]
+        if len(vals) - start != 7 * len(joints):
             raise DatagramError(
                 "malformed",
                 f"actor {name!r}: every joint needs numeric position x y z and rotation x y z w",
             )
-        try:
-            table = np.array(vals, dtype=np.float64).reshape(len(joints), 7)
-        except OverflowError:  # an integer past float64
-            raise DatagramError("malformed", f"actor {name!r} has a number out of range") from None
-        if not np.isfinite(table).all():
-            raise DatagramError("malformed", f"actor {name!r} has NaN or infinite values")
-        pos = table[:, :3]
-        rot = table[:, 3:]
         dims = a.get("dimensions")
         height = hip = 0.0
         if type(dims) is dict:
             height = _number(dims.get("totalHeight", 0), "totalHeight")
             hip = _number(dims.get("hipHeight", 0), "hipHeight")
-        actors.append(RokokoActor(name, joints, pos, rot, (height, hip)))
-    return fps, ts, actors
+        found.append((name, joints, (height, hip), start // 7))
+    if not found:
+        return fps, ts, [], _NO_JOINTS
+    # numpy would quietly parse "1.5" or True: only JSON numbers are numbers here.
+    if not set(map(type, vals)) <= _NUMBER_TYPES:
+        bad = next(n for n, _j, _d, s in reversed(found) if 7 * s <= _first_non_number(vals))
+        raise DatagramError(
+            "malformed",
+            f"actor {bad!r}: every joint needs numeric position x y z and rotation x y z w",
+        )
+    try:
+        table = np.array(vals, dtype=np.float64).reshape(-1, 7)
+    except OverflowError:  # an integer past float64
+        bad = found[0][0] if len(found) == 1 else "an actor"
+        raise DatagramError("malformed", f"actor {bad!r} has a number out of range") from None
+    if not np.isfinite(_add_reduce(table, None)):  # one reduction; on doubt, look closer
+        rows = np.flatnonzero(~np.isfinite(table).all(axis=1))
+        if len(rows):
+            bad = next(n for n, _j, _d, s in reversed(found) if s <= rows[0])
+            raise DatagramError("malformed", f"actor {bad!r} has NaN or infinite values")
+    actors = []
+    for name, joints, dims, start in found:
+        part = table[start : start + len(joints)]
+        actors.append(RokokoActor(name, joints, part[:, :3], part[:, 3:], dims))
+    return fps, ts, actors, table
+
+
+def _first_non_number(vals: list[Any]) -> int:
+    return next(k for k, v in enumerate(vals) if type(v) not in _NUMBER_TYPES)
+
+
+_add_reduce = np.add.reduce
+
+
+def _to_local(parents: NDArray[np.int64]) -> WorldToLocal:
+    """World to local of Rokoko's left-handed poses, mirrored into right-handed ones."""
+    return WorldToLocal(parents, rotation_map=MIRROR_Z_ROTATION, position_map=MIRROR_Z_POSITION)
 
 
 def _hierarchy(joints: tuple[str, ...]) -> NDArray[np.int64]:
@@ -313,7 +371,7 @@ class RokokoReceiver(Receiver):
     def on_datagram(
         self, sock: socket.socket, data: bytes, addr: tuple[str, int], now: int
     ) -> None:
-        fps, _ts, actors = decode_packet(data)
+        fps, _ts, actors, table = _decode(data)
         if not actors:
             return
         capture = time.time_ns()
@@ -327,26 +385,28 @@ class RokokoReceiver(Receiver):
             st = self.actors.get(subject)
             if st is None or st.joints != a.joints:
                 parents = _hierarchy(a.joints)
-                st = _ActorState(a.joints, parents, a.dimensions, WorldToLocal(parents))
+                st = _ActorState(a.joints, parents, a.dimensions, _to_local(parents))
                 self.actors[subject] = st
             states.append((subject, st, a))
-        # Every actor of the datagram at once: left-handed world -> right-handed world -> local.
-        if len(actors) == 1:
-            to_local = states[0][1].to_local
-            rot, pos = mirror_z(actors[0].rotations, actors[0].positions)
-        else:
-            to_local = self._stacked_to_local(tuple(st for _s, st, _a in states))
-            rot = np.concatenate([a.rotations for a in actors])
-            pos = np.concatenate([a.positions for a in actors])
-            rot[:, 1:3] *= -1.0  # see receiver.mirror_z
-            pos[:, 2] *= -1.0
-        all_rot, all_trans = to_local(rot, pos)
+        # Every actor of the datagram at once: left-handed world -> local -> right-handed (the
+        # mirror is folded into world to local; see receiver.mirror_z).
+        to_local = (
+            states[0][1].to_local
+            if len(actors) == 1
+            else self._stacked_to_local(tuple(st for _s, st, _a in states))
+        )
+        to_local.buffer[: len(table), 1:] = table
+        pose = to_local.pose()
+        # The table was finite; one reduction catches what overflowed on the way.
+        if not math.isfinite(float(_add_reduce(pose, None))):
+            raise DatagramError("malformed", "a pose overflows")
         start = 0
+        sink = self.sink
         for subject, st, a in states:
             stop = start + len(a.joints)
-            local_rot, local_trans = all_rot[start:stop], all_trans[start:stop]
+            local_rot, local_trans = pose[start:stop, :4], pose[start:stop, 4:]
             start = stop
-            if st.skeleton is None or st.dimensions != a.dimensions or self.sink.is_stale(subject):
+            if st.skeleton is None or st.dimensions != a.dimensions or sink.is_stale(subject):
                 # New actor, new proportions, or back after a silence (maybe another body).
                 st.dimensions = a.dimensions
                 offsets = np.round(local_trans / _OFFSET_GRID) * _OFFSET_GRID
@@ -358,8 +418,8 @@ class RokokoReceiver(Receiver):
                     channels=(_CHANNELS,) * len(a.joints),
                     units="m",
                 )
-            self.sink.skeleton(subject, st.skeleton, rate=fps, description=f"Rokoko actor {a.name}")
-            self.sink.frame(subject, local_rot, local_trans, capture_ns=capture, now_ns=now)
+            sink.skeleton(subject, st.skeleton, rate=fps, description=f"Rokoko actor {a.name}")
+            sink.frame(subject, local_rot, local_trans, capture_ns=capture, now_ns=now, finite=True)
 
     def _stacked_to_local(self, states: tuple[_ActorState, ...]) -> WorldToLocal:
         """World to local for several actors' joints one after another (one array call)."""
@@ -372,7 +432,7 @@ class RokokoReceiver(Receiver):
         for st in states:
             parents.append(np.where(st.parents >= 0, st.parents + base, -1))
             base += len(st.parents)
-        w2l = WorldToLocal(np.concatenate(parents))
+        w2l = _to_local(np.concatenate(parents))
         if len(self._stacked) >= _MAX_CACHED:
             self._stacked.clear()
         self._stacked[key] = (states, w2l)

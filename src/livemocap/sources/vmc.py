@@ -24,13 +24,14 @@ import logging
 import math
 import socket
 import time
+from dataclasses import dataclass
 from itertools import chain
 
 import numpy as np
 from numpy.typing import NDArray
 
 from livemocap.model import Skeleton
-from livemocap.sources.osc import OscMessage, decode_packet_split
+from livemocap.sources.osc import OscMessage, decode_packet, decode_packet_split, float_layout
 from livemocap.sources.receiver import BusSink, DatagramError, Receiver, open_udp
 
 __all__ = ["DEFAULT_PORT", "HUMANOID_BONES", "VmcReceiver"]
@@ -116,6 +117,23 @@ _MIRROR = _mirror_matrix()
 _MAX_ROW_CACHE = 64
 
 
+@dataclass(slots=True)
+class _Layout:
+    """A datagram layout seen before (see :func:`osc.float_layout`), for the fast path."""
+
+    fixed_idx: NDArray[np.intp]  # words that must equal the learnt datagram's
+    fixed: bytes  # their bytes
+    float_idx: NDArray[np.intp]  # the words of each bone's (and the root's) 7 floats, in rows
+    rows: NDArray[np.intp]  # the pose table row of each of those
+    time_word: int  # word of /VMC/Ext/T's float, -1 if none
+    loaded: int | None  # /VMC/Ext/OK's value in it (None if absent)
+    ignored: int  # messages the general path ignores
+
+
+_MAX_LAYOUTS = 16
+_WORDS = np.dtype("<u4")
+
+
 def _pose_args(m: OscMessage, n_floats: tuple[int, ...]) -> tuple[str, list[float]]:
     a = m.args
     if m.tags == ",sfffffff":  # the usual form: the tags already say name + 7 floats
@@ -164,6 +182,7 @@ class VmcReceiver(Receiver):
         # Row of each bone for the bone name sequences datagrams carry (one or two in practice).
         self._rows: dict[tuple[str, ...], NDArray[np.intp]] = {}
         self._parents: NDArray[np.int64] = np.zeros(0, np.int64)
+        self._layouts: dict[int, _Layout] = {}
         self._skeleton: Skeleton | None = None
         self._rebuild = True
         self.sink.source = f"vmc udp {host}:{self.port}"
@@ -173,9 +192,17 @@ class VmcReceiver(Receiver):
         """The bound UDP port."""
         return int(self.sock.getsockname()[1])
 
+    #: Take datagrams laid out like one seen before through :meth:`_fast_datagram` (False:
+    #: every datagram takes the general path; the tests compare the two).
+    fast = True
+
     def on_datagram(
         self, sock: socket.socket, data: bytes, addr: tuple[str, int], now: int
     ) -> None:
+        if self.fast:
+            layout = self._layouts.get(len(data))
+            if layout is not None and self._fast_datagram(layout, data, now):
+                return
         messages, bones, offsets = decode_packet_split(data, _BONE_HEAD, _BONE_NAMES, _BONE_BYTES)
         # Check the whole datagram before using any of it: a bad one changes nothing.
         updates: list[tuple[str, list[float]]] = []
@@ -216,6 +243,71 @@ class VmcReceiver(Receiver):
                 raise DatagramError("malformed", f"bones {[name]} have NaN or infinite values")
         self._apply(bones, table, updates)
         self._publish(now)
+        if self.fast and len(self._layouts) < _MAX_LAYOUTS:
+            self._learn(data)
+
+    def _learn(self, data: bytes) -> None:
+        """Remember the layout of ``data``, a datagram the general path has just applied.
+
+        A later datagram whose every word but the floats (and the bundle time tag) is the
+        same carries the same messages, so the general path would do the same with it, only
+        with other values: :meth:`_fast_datagram` does that with a few array operations.
+        """
+        layout = float_layout(data)
+        if layout is None:
+            return
+        messages = decode_packet(data)
+        fixed = np.ones(len(data) // 4, bool)
+        fixed[2:4] = False  # the bundle's time tag
+        rows: list[int] = []
+        floats: list[int] = []
+        time_word = -1
+        loaded = None
+        ignored = 0
+        for m, (address, words) in zip(messages, layout, strict=True):
+            fixed[words] = False
+            if address == "/VMC/Ext/Bone/Pos" or address == "/VMC/Ext/Root/Pos":
+                if m.tags[:2] != ",s" or len(words) != len(m.args) - 1 or len(words) < 7:
+                    return  # a form the general path reads differently
+                name = "root" if address == "/VMC/Ext/Root/Pos" else str(m.args[0])
+                rows.append(self._index[name])
+                floats.extend(words[:7])
+            elif address == "/VMC/Ext/OK":
+                loaded = int(m.args[0])  # type: ignore[arg-type]
+            elif address == "/VMC/Ext/T":
+                time_word = words[0]
+            else:
+                ignored += 1
+        if not rows or len(set(rows)) != len(rows):
+            return  # repeated bones: the general path's order decides which one counts
+        words_of = np.frombuffer(data, _WORDS)
+        fixed_idx = np.flatnonzero(fixed)
+        self._layouts[len(data)] = _Layout(
+            fixed_idx,
+            words_of.take(fixed_idx).tobytes(),
+            np.array(floats, np.intp),
+            np.array(rows, np.intp),
+            time_word,
+            loaded,
+            ignored,
+        )
+
+    def _fast_datagram(self, layout: _Layout, data: bytes, now: int) -> bool:
+        """Apply ``data`` if it has ``layout``; False (nothing changed) otherwise."""
+        words = np.frombuffer(data, _WORDS)
+        if words.take(layout.fixed_idx).tobytes() != layout.fixed or (
+            layout.loaded is not None and layout.loaded != self.loaded
+        ):
+            return False
+        vals = words.take(layout.float_idx).view(_BE_F4).reshape(-1, 7)
+        if not math.isfinite(float(vals.sum(dtype=np.float64))):
+            return False  # the general path says which bone
+        if layout.time_word >= 0:
+            self.sender_time = float(words[layout.time_word : layout.time_word + 1].view(_BE_F4)[0])
+        self._table[layout.rows] = vals
+        self.ignored += layout.ignored
+        self._publish(now)
+        return True
 
     def _apply(
         self, bones: list[str], vals: NDArray[np.floating], updates: list[tuple[str, list[float]]]
@@ -258,6 +350,7 @@ class VmcReceiver(Receiver):
             parents.append(self._index[p] if p else -1)
         self._parents = np.array(parents, dtype=np.int64)
         self._rows.clear()
+        self._layouts.clear()
         self._rebuild = True
 
     def _publish(self, now: int) -> None:
