@@ -10,6 +10,8 @@ unknown subjects, NaN, split samples, truncation at every byte), plus the golden
 
 from __future__ import annotations
 
+import json
+import struct
 from typing import Any
 
 import numpy as np
@@ -24,7 +26,20 @@ from livemocap.sources.emitters.natnet import (
 )
 from livemocap.sources.mvn import MvnReceiver
 from livemocap.sources.natnet import NatNetReceiver, decode_server_info
-from livemocap.sources.receiver import BusSink, Receiver
+from livemocap.sources.osc import encode_bundle, encode_message
+from livemocap.sources.receiver import (
+    MIRROR_Z_POSITION,
+    MIRROR_Z_ROTATION,
+    AxesMap,
+    BusSink,
+    Receiver,
+    WorldToLocal,
+    mirror_z,
+)
+from livemocap.sources.rokoko import BODY_JOINTS, RokokoReceiver, _hierarchy
+from livemocap.sources.vmc import HUMANOID_BONES, VmcReceiver
+from livemocap.transforms import quat
+from livemocap.transforms.axes import basis_rotation, unit_scale
 from tests.sources.test_natnet import golden_frame, golden_modeldef
 
 ADDR = ("127.0.0.1", 5)
@@ -309,3 +324,161 @@ def test_mvn_truncated_and_altered_poses_are_dropped_alike(rng: np.random.Genera
         assert pair.rxs[0].stats.dropped_total >= len(good)
     finally:
         pair.close()
+
+
+# ----------------------------------------------------------------------------------------------
+# VMC
+
+
+def vmc_bundle(
+    rng: np.random.Generator,
+    bones: list[str],
+    *,
+    loaded: int = 1,
+    extra: bool = False,
+    nan: bool = False,
+) -> bytes:
+    msgs = [encode_message("/VMC/Ext/OK", [loaded]), encode_message("/VMC/Ext/T", [rng.random()])]
+    root = [float(v) for v in rng.normal(size=3)] + [float(v) for v in random_quats(rng, 1)[0]]
+    msgs.append(encode_message("/VMC/Ext/Root/Pos", ["root", *root]))
+    for name in bones:
+        vals = [float(v) for v in rng.normal(size=3)] + [float(v) for v in random_quats(rng, 1)[0]]
+        msgs.append(encode_message("/VMC/Ext/Bone/Pos", [name, *vals]))
+    if extra:  # valid VMC the receiver ignores, with floats that change every frame
+        msgs.append(encode_message("/VMC/Ext/Blend/Val", ["Joy", float(rng.random())]))
+    if nan:
+        k = int(rng.integers(0, len(msgs)))
+        if msgs[k].startswith(b"/VMC/Ext/Bone/Pos") or msgs[k].startswith(b"/VMC/Ext/Root"):
+            msgs[k] = msgs[k][:-4] + struct.pack(">f", float("nan"))
+    return encode_bundle(msgs)
+
+
+def test_vmc_learnt_layouts_match_the_general_path(rng: np.random.Generator) -> None:
+    names = [n for n, _p in HUMANOID_BONES]
+    hits: list[bool] = []
+    for _trial in range(12):
+        pair = Pair(lambda sink: VmcReceiver(sink, port=0))
+        fast: Any = pair.rxs[0]
+
+        def counted(layout: Any, d: bytes, now: int, take: Any = fast._fast_datagram) -> bool:
+            hits.append(take(layout, d, now))
+            return bool(hits[-1])
+
+        fast._fast_datagram = counted
+        try:
+            bones = list(rng.choice(names, int(rng.integers(1, 30)), replace=False))
+            loaded = 1
+            extra = bool(rng.random() < 0.5)
+            for _f in range(30):
+                case = rng.choice(["same"] * 8 + ["nan", "grow", "reorder", "loaded", "junk"])
+                if case == "grow":
+                    bones.append(str(rng.choice([n for n in names if n not in bones] or names)))
+                elif case == "reorder":
+                    bones = list(rng.permutation(bones))
+                elif case == "loaded":
+                    loaded = int(rng.integers(0, 3))
+                d = vmc_bundle(rng, bones, loaded=loaded, extra=extra, nan=case == "nan")
+                if case == "junk":
+                    bad = bytearray(d)
+                    bad[int(rng.integers(0, len(bad)))] ^= 0xFF
+                    d = bytes(bad)
+                pair.feed(d)
+            pair.check()
+            assert all(rx.loaded == pair.rxs[0].loaded for rx in pair.rxs)  # type: ignore[attr-defined]
+            assert pair.rxs[0].sender_time == pair.rxs[1].sender_time  # type: ignore[attr-defined]
+            assert pair.rxs[0].ignored == pair.rxs[1].ignored  # type: ignore[attr-defined]
+        finally:
+            pair.close()
+    assert sum(hits) > 0.5 * len(hits)
+
+
+def test_vmc_truncated_datagrams_are_dropped_alike(rng: np.random.Generator) -> None:
+    pair = Pair(lambda sink: VmcReceiver(sink, port=0))
+    try:
+        bones = ["Hips", "Spine", "Chest", "Neck", "Head"]
+        pair.feed(vmc_bundle(rng, bones))
+        good = vmc_bundle(rng, bones)  # the learnt layout
+        for cut in range(len(good)):
+            pair.feed(good[:cut])
+        pair.feed(good + b"\0" * 4)
+        pair.check()
+        assert pair.rxs[0].stats.dropped_total >= len(good) // 4
+    finally:
+        pair.close()
+
+
+# ----------------------------------------------------------------------------------------------
+# Rokoko (one path): against the documented conversion, quaternion by quaternion
+
+
+def test_rokoko_receiver_matches_mirror_then_world_to_local(rng: np.random.Generator) -> None:
+    names = [n for n, _p in BODY_JOINTS]
+    rec = Recorder()
+    rx = RokokoReceiver(BusSink(rec, stale_after=1e9), port=0)
+    try:
+        for _f in range(40):
+            actors, expected = [], {}
+            for k in range(int(rng.integers(1, 5))):
+                joints = ["hip", *rng.choice(names[1:], int(rng.integers(0, 30)), replace=False)]
+                pos, wxyz = rng.normal(size=(len(joints), 3)), random_quats(rng, len(joints))
+                body = {
+                    j: {
+                        "position": dict(zip("xyz", map(float, p), strict=True)),
+                        "rotation": dict(zip("wxyz", map(float, q), strict=True)),
+                    }
+                    for j, p, q in zip(joints, pos, wxyz, strict=True)
+                }
+                actors.append({"name": f"a{k}", "body": body})
+                order = sorted(range(len(joints)), key=lambda i: names.index(joints[i]))
+                mq, mp = mirror_z(wxyz[order], pos[order])
+                parents = _hierarchy(tuple(joints[i] for i in order))
+                lq = np.array(mq)
+                lt = np.array(mp)
+                for j, p in enumerate(parents):
+                    if p >= 0:
+                        inv = quat.conjugate(mq[p])
+                        lq[j] = quat.multiply(inv, mq[j])
+                        lt[j] = quat.rotate(inv, mp[j] - mp[p])
+                expected[f"a{k}"] = (lq, lt)
+            rec.log.clear()
+            doc = {"version": 3, "fps": 60, "scene": {"timestamp": 0.0, "actors": actors}}
+            rx._handle(rx._sockets[0], json.dumps(doc).encode(), ADDR)
+            frames = [e for e in rec.log if e[0] == "frame"]
+            assert [e[1] for e in frames] == list(expected)
+            for _kind, subject, rot, trans, _root in frames:
+                np.testing.assert_allclose(rot, expected[subject][0], atol=1e-6)  # float32 bus
+                np.testing.assert_allclose(trans, expected[subject][1], atol=1e-6)
+        assert rx.stats.dropped_total == 0
+    finally:
+        rx.close()
+
+
+# ----------------------------------------------------------------------------------------------
+# WorldToLocal: maps folded into the weights equal the maps applied to the result
+
+
+def test_world_to_local_folds_axis_and_mirror_maps(rng: np.random.Generator) -> None:
+    axes = AxesMap(basis_rotation("z", "y"), unit_scale("cm", "m"))
+    for _ in range(100):
+        n = int(rng.integers(1, 50))
+        parents = np.array([-1] + [int(rng.integers(-1, j)) for j in range(1, n)])
+        q, x = random_quats(rng, n), rng.normal(size=(n, 3))
+        plain = WorldToLocal(parents)
+        lq, lt = plain(q, x)
+        # The definition, with quat's own functions: conj(parent) * q, conj(parent) (x - x_p).
+        root = parents < 0
+        pq = np.where(root[:, None], [1.0, 0, 0, 0], q[parents])
+        px = np.where(root[:, None], 0.0, x[parents])
+        np.testing.assert_allclose(lq, quat.multiply(quat.conjugate(pq), q), atol=1e-12)
+        np.testing.assert_allclose(lt, quat.rotate(quat.conjugate(pq), x - px), atol=1e-12)
+        folded = WorldToLocal(
+            parents, rotation_map=axes.rotation_matrix, position_map=axes.position_matrix
+        )
+        want = plain(*axes(q, x))
+        for got, ref in zip(folded(q, x), want, strict=True):
+            np.testing.assert_allclose(got, ref, atol=1e-12)
+        mirrored = WorldToLocal(
+            parents, rotation_map=MIRROR_Z_ROTATION, position_map=MIRROR_Z_POSITION
+        )
+        for got, ref in zip(mirrored(q, x), plain(*mirror_z(q, x)), strict=True):
+            np.testing.assert_allclose(got, ref, atol=1e-12)

@@ -128,6 +128,7 @@ _FINGERS: tuple[tuple[str, int], ...] = (
 _CHANNELS = ("Xposition", "Yposition", "Zposition", "Zrotation", "Xrotation", "Yrotation")
 _SEGMENT_DTYPE = np.dtype([("id", ">i4"), ("p", ">f4", 3), ("q", ">f4", 4)])
 _BE_F4 = np.dtype(">f4")
+_add_reduce = np.add.reduce
 _MAX_PENDING = 16
 
 
@@ -479,8 +480,10 @@ class MvnReceiver(Receiver):
         ):
             return False
         rec = np.frombuffer(data, _BE_F4, 8 * items, HEADER.size).reshape(items, 8)
-        if rec[:, 0].tobytes() != ch.ids_wire:
-            return False
+        if rec[:, 0].tobytes() != ch.ids_wire or not math.isfinite(
+            float(_add_reduce(rec[:, 1:], None))
+        ):
+            return False  # the general path says what is wrong
         # Column 0 receives the ids' bits as floats: the buffer's free column, never read.
         ch.to_local.buffer[:items] = rec
         self._publish_pose(ch, sample, tc, now)
@@ -546,9 +549,8 @@ class MvnReceiver(Receiver):
     def _publish_pose(self, ch: _Character, sample: int, time_code: int, now: int) -> None:
         """World to local of the pose in ``ch.to_local.buffer``, then the bus."""
         assert ch.to_local is not None
+        # Finite float32 input (checked by both paths) cannot overflow float64 math.
         pose = ch.to_local.pose()
-        if not math.isfinite(float(np.add.reduce(pose, None))):
-            raise DatagramError("malformed", "pose has NaN or infinite values", 24)
         local_rot, local_trans = pose[:, :4], pose[:, 4:]
         self._update_rate(ch, sample, time_code)
         rescaled = ch.scale is not None and not ch.scale_applied

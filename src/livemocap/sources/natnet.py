@@ -1162,14 +1162,15 @@ class NatNetReceiver(Receiver):
         # The bones' floats (x y z, qx qy qz qw) in one strided view, reordered to w x y z and
         # x y z by one gather.
         out: NDArray[np.floating] = floats[..., _WXYZ_XYZ]
+        if not math.isfinite(float(_add_reduce(out, None))):
+            return False  # the general path publishes the good skeletons and drops the rest
+        # Finite float32 input cannot overflow the float64 math below.
         if plan.to_local is not None:
             plan.to_local.buffer[:total, 1:] = out.reshape(total, 7)[:, _BUFFER_ORDER]
             out = plan.to_local.pose().reshape(n, bones, 7)
         elif self.axes is not None:
             rot, pos = self.axes(out[..., :4], out[..., 4:])
             out = np.concatenate([rot, pos], axis=2)
-        if not math.isfinite(float(_add_reduce(out, None))):
-            return False  # the general path publishes the good skeletons and drops the rest
         self.sink.frames(plan.subjects, out[..., :4], out[..., 4:], capture_ns=capture, now_ns=now)
         return True
 
