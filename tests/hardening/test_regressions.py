@@ -131,3 +131,70 @@ def test_c3d_nan_analog_rate_is_not_a_crash() -> None:
 
     with contextlib.suppress(C3DError):  # refusing it is fine too; a ValueError is not
         read_c3d_bytes(C3D_NAN_RATE, path="fuzz.c3d")
+
+
+# tools/fuzz.py c3d, seed 1020 (a hang, 26-37 s): a char parameter with dimensions
+# (0, 0, 87, 30, 93, 131) stores nothing, yet its plain value was built as nested lists of the
+# other dimensions, 32 million empty lists. Fixed in formats/c3d.py: an empty parameter whose
+# other dimensions would expand past 65535 lists reads as [], and all zero-width strings of a
+# file together expand to at most 65535 (thousands of 255 x 255 empty-string parameters took
+# minutes the same way).
+
+
+def _c3d_with_extra_parameters(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, extra: list[tuple[str, tuple[int, ...]]]
+) -> bytes:
+    """A small C3D written by our writer with extra empty char parameters in group POINT."""
+    import numpy as np
+
+    from livemocap.formats import c3d
+    from livemocap.model import MarkerClip
+
+    build = c3d._ParamWriter.build
+
+    def build_with_extra(self: Any) -> bytes:
+        for name, dims in extra:
+            self.add("POINT", name, -1, dims, b"")
+        return build(self)
+
+    monkeypatch.setattr(c3d._ParamWriter, "build", build_with_extra)
+    clip = MarkerClip(
+        labels=["A", "B"],
+        positions=np.zeros((4, 2, 3)),
+        residuals=np.zeros((4, 2)),
+        camera_masks=np.zeros((4, 2), np.uint8),
+        rate=100.0,
+        units="mm",
+    )
+    c3d.write_c3d(tmp_path / "extra.c3d", clip)
+    return (tmp_path / "extra.c3d").read_bytes()
+
+
+def test_c3d_empty_parameter_with_huge_other_dimensions_is_not_a_hang(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from livemocap.formats.c3d import read_c3d_bytes
+
+    data = _c3d_with_extra_parameters(tmp_path, monkeypatch, [("ZDIMS", (0, 0, 87, 30, 93, 131))])
+    t0 = time.perf_counter()
+    f = read_c3d_bytes(data, path="fuzz.c3d")
+    assert time.perf_counter() - t0 < 1.0
+    p = f.parameters["POINT"]["ZDIMS"]
+    assert p["value"] == [] and p["dims"] == [0, 0, 87, 30, 93, 131]
+    assert list(f.markers.labels) == ["A", "B"]
+
+
+def test_c3d_many_empty_string_parameters_are_not_a_hang(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from livemocap.formats.c3d import read_c3d_bytes
+
+    extra = [(f"Z{k:04d}", (0, 255, 255)) for k in range(1500)]
+    data = _c3d_with_extra_parameters(tmp_path, monkeypatch, extra)
+    t0 = time.perf_counter()
+    f = read_c3d_bytes(data, path="fuzz.c3d")
+    assert time.perf_counter() - t0 < 2.0
+    values = [f.parameters["POINT"][name]["value"] for name, _ in extra]
+    # The first one expands (255 x 255 empty strings, within the budget); the rest read as [].
+    assert values[0] == [[""] * 255] * 255
+    assert all(v == [] for v in values[2:])

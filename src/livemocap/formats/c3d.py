@@ -56,6 +56,8 @@ TYPE_NAMES: Final = {-1: "char", 1: "byte", 2: "int16", 4: "float"}
 #: Header word 150 (and 148) key value: 4-character event labels / label-range section present.
 HEADER_KEY: Final = 12345
 MAX_HEADER_EVENTS: Final = 18
+#: Most zero-width strings expanded per file (they hold nothing; only damaged files have many).
+_MAX_EMPTY_STRINGS = 65535
 #: The user guide allows 7 dimensions; more are kept but given as a flat list.
 MAX_DIMS: Final = 7
 
@@ -333,6 +335,9 @@ class _Reader:
         self.params: dict[tuple[str, str], _Param] = {}
         self.groups: dict[str, _Group] = {}
         self._strings: dict[int, list[str]] = {}
+        # Zero-width strings take no bytes, so the file does not bound how many there are:
+        # all of them together may expand to at most this many (one parameter's worth).
+        self._empty_strings_left = _MAX_EMPTY_STRINGS
 
     def error(self, message: str, offset: int | None) -> C3DError:
         return C3DError(message, path=self.path, offset=offset)
@@ -635,9 +640,14 @@ class _Reader:
         width = param.dims[0]
         raw = param.data
         if width == 0:
-            # Zero-width strings take no bytes, so their count is not bounded by the file.
+            # Zero-width strings take no bytes, so their count is not bounded by the file: a
+            # damaged file can declare thousands of parameters of 255^6 empty strings each.
             n = math.prod(param.dims[1:])
-            out = [""] * n if n <= 65535 else []
+            if n <= self._empty_strings_left:
+                self._empty_strings_left -= n
+                out = [""] * n
+            else:
+                out = []
         elif raw.isascii():
             text = raw.decode("ascii")
             out = [text[i : i + width].rstrip(_PAD) for i in range(0, len(text), width)]
@@ -670,6 +680,10 @@ class _Reader:
 
     def plain_value(self, param: _Param) -> Any:
         dims = param.dims
+        if 0 in dims and math.prod(d for d in dims if d) > _MAX_EMPTY_STRINGS:
+            # Nothing is stored, but nested lists of the other dimensions would still be built:
+            # (0, 0, 87, 30, 93, 131) is 32 million empty lists from a 10-byte record.
+            return []
         if param.type == -1:
             if len(dims) <= 1:
                 return _decode_text(param.data)
