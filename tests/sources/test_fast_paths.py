@@ -416,10 +416,13 @@ def test_rokoko_receiver_matches_mirror_then_world_to_local(rng: np.random.Gener
     rec = Recorder()
     rx = RokokoReceiver(BusSink(rec, stale_after=1e9), port=0)
     try:
-        for _f in range(40):
+        for f in range(40):
             actors, expected = [], {}
+            shared = ["hip", *rng.choice(names[1:], int(rng.integers(0, 30)), replace=False)]
             for k in range(int(rng.integers(1, 5))):
-                joints = ["hip", *rng.choice(names[1:], int(rng.integers(0, 30)), replace=False)]
+                joints = shared  # every other frame one body layout for all: one bus call
+                if f % 2:
+                    joints = ["hip", *rng.choice(names[1:], int(rng.integers(0, 30)), False)]
                 pos, wxyz = rng.normal(size=(len(joints), 3)), random_quats(rng, len(joints))
                 body = {
                     j: {

@@ -404,12 +404,10 @@ class RokokoReceiver(Receiver):
         sink = self.sink
         for subject, st, a in states:
             stop = start + len(a.joints)
-            local_rot, local_trans = pose[start:stop, :4], pose[start:stop, 4:]
-            start = stop
             if st.skeleton is None or st.dimensions != a.dimensions or sink.is_stale(subject):
                 # New actor, new proportions, or back after a silence (maybe another body).
                 st.dimensions = a.dimensions
-                offsets = np.round(local_trans / _OFFSET_GRID) * _OFFSET_GRID
+                offsets = np.round(pose[start:stop, 4:] / _OFFSET_GRID) * _OFFSET_GRID
                 st.skeleton = Skeleton(
                     names=a.joints,
                     parents=st.parents,
@@ -418,8 +416,21 @@ class RokokoReceiver(Receiver):
                     channels=(_CHANNELS,) * len(a.joints),
                     units="m",
                 )
+            start = stop
             sink.skeleton(subject, st.skeleton, rate=fps, description=f"Rokoko actor {a.name}")
-            sink.frame(subject, local_rot, local_trans, capture_ns=capture, now_ns=now, finite=True)
+        n = len(states[0][2].joints)
+        if all(len(a.joints) == n for _s, _st, a in states):
+            # The usual scene: actors of one body layout, published with one call.
+            poses = pose.reshape(len(states), n, 7)
+            subjects = [subject for subject, _st, _a in states]
+            sink.frames(subjects, poses[..., :4], poses[..., 4:], capture_ns=capture, now_ns=now)
+            return
+        start = 0
+        for subject, _st, a in states:
+            stop = start + len(a.joints)
+            rot, trans = pose[start:stop, :4], pose[start:stop, 4:]
+            start = stop
+            sink.frame(subject, rot, trans, capture_ns=capture, now_ns=now, finite=True)
 
     def _stacked_to_local(self, states: tuple[_ActorState, ...]) -> WorldToLocal:
         """World to local for several actors' joints one after another (one array call)."""
