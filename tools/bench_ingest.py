@@ -17,12 +17,14 @@ datagram, 1 per MVN/Axis/VMC datagram): on a machine shared with other work, wal
 drop with the load while CPU time per datagram does not. The wall-clock rate of "decode" is
 printed too. The target is 10 x the protocol's maximum documented rate x 4 subjects.
 
-Run: ``.venv/bin/python tools/bench_ingest.py`` (about 20 s; ``--seconds 0.5`` is quicker).
+Run: ``.venv/bin/python tools/bench_ingest.py`` (about 25 s; ``--seconds 0.5`` is quicker,
+``--only P`` runs one protocol, ``--stdlib-json`` measures Rokoko without orjson).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import shutil
 import socket
@@ -37,6 +39,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
+import livemocap.sources.rokoko as rokoko_module
 from livemocap.bus.publisher import Publisher
 from livemocap.sources.axis import AxisReceiver, AxisTemplate
 from livemocap.sources.emitters.axis import AxisBroadcaster
@@ -49,7 +52,6 @@ from livemocap.sources.mvn import MvnReceiver
 from livemocap.sources.natnet import NatNetReceiver, decode_server_info
 from livemocap.sources.receiver import BusSink, Receiver
 from livemocap.sources.rokoko import RokokoReceiver
-from livemocap.sources.rokoko import _loads as json_loads
 from livemocap.sources.vmc import VmcReceiver
 
 BVH = Path(__file__).resolve().parents[2] / "shared" / "data" / "bvh" / "01_01.bvh"
@@ -153,7 +155,7 @@ def floor_rate(datagrams: list[bytes], seconds: float, is_json: bool) -> float:
         for d in datagrams:
             b = bytes(d)
             if is_json:
-                json_loads(b)
+                rokoko_module._loads(b)
             else:
                 np.frombuffer(b, np.uint8, len(b) - len(b) % 4).view("<f4")
         n += len(datagrams)
@@ -192,7 +194,15 @@ def main() -> int:
     ap.add_argument(
         "--only", action="append", choices=sorted(MAX_RATE), help="protocols to run (repeatable)"
     )
+    ap.add_argument(
+        "--stdlib-json",
+        action="store_true",
+        help="Rokoko parses with the standard library's json even if orjson is installed",
+    )
     args = ap.parse_args()
+    if args.stdlib_json:
+        rokoko_module._loads = json.loads
+    json_loads = rokoko_module._loads
     if not BVH.exists():
         print(f"need {BVH}", file=sys.stderr)
         return 2
