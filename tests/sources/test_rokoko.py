@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from livemocap.kinematics import forward_kinematics
+from livemocap.sources import rokoko
 from livemocap.sources.emitters.emitter import prepare_clip
 from livemocap.sources.emitters.rokoko import RokokoStreamer
 from livemocap.sources.receiver import DatagramError
@@ -41,7 +42,15 @@ GOLDEN = (
 )
 
 
-def test_golden_document_decodes_in_tree_order() -> None:
+@pytest.fixture(params=["default", "stdlib"])
+def json_parser(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str:
+    """Runs a test with the receiver's parser (orjson when installed) and with json's."""
+    if request.param == "stdlib":
+        monkeypatch.setattr(rokoko, "_loads", json.loads)
+    return str(request.param)
+
+
+def test_golden_document_decodes_in_tree_order(json_parser: str) -> None:
     fps, ts, actors = decode_packet(GOLDEN.encode())
     assert (fps, ts) == (100.0, 12.5)
     (a,) = actors
@@ -71,7 +80,7 @@ def test_left_handed_stream_becomes_right_handed() -> None:
         assert wr[0, 0, 0] * wr[0, 0, 2] < 0  # -90 degrees about y
 
 
-def test_bad_documents_are_rejected(rng: np.random.Generator) -> None:
+def test_bad_documents_are_rejected(rng: np.random.Generator, json_parser: str) -> None:
     doc = json.loads(GOLDEN)
     cases = {
         "not json": b"{nope",
@@ -90,6 +99,9 @@ def test_bad_documents_are_rejected(rng: np.random.Generator) -> None:
         ).encode(),
         "nan": GOLDEN.replace('"y": 1.1', '"y": NaN').encode(),
         "string number": GOLDEN.replace('"y": 1.1', '"y": "1.1"').encode(),
+        "bool number": GOLDEN.replace('"y": 1.1', '"y": true').encode(),
+        "huge integer": GOLDEN.replace('"y": 1.1', '"y": ' + "9" * 400).encode(),
+        "infinite": GOLDEN.replace('"y": 1.1', '"y": 1e999').encode(),
         "lz4": b"\x04\x22\x4d\x18" + b"\0" * 20,
         "binary": b"\x00\x01\x02",
     }

@@ -286,7 +286,7 @@ def _decode(data: bytes) -> tuple[float, float, list[RokokoActor], NDArray[np.fl
             f"actor {bad!r}: every joint needs numeric position x y z and rotation x y z w",
         )
     try:
-        table = np.array(vals, dtype=np.float64).reshape(-1, 7)
+        table = np.fromiter(vals, np.float64, len(vals)).reshape(-1, 7)
     except OverflowError:  # an integer past float64
         bad = found[0][0] if len(found) == 1 else "an actor"
         raise DatagramError("malformed", f"actor {bad!r} has a number out of range") from None
