@@ -21,6 +21,7 @@ from __future__ import annotations
 import socket
 import struct
 import threading
+import time
 from collections.abc import Iterator
 from typing import Any
 
@@ -177,7 +178,15 @@ class AxisRelay(threading.Thread):
     def _run(self) -> None:
         self.server.settimeout(30)
         client, _ = self.server.accept()
-        up = socket.create_connection(("127.0.0.1", self.upstream), timeout=10)
+        deadline = time.monotonic() + 30
+        while True:  # the emitter may still be starting (an interpreter on a loaded machine)
+            try:
+                up = socket.create_connection(("127.0.0.1", self.upstream), timeout=10)
+                break
+            except ConnectionRefusedError:
+                if time.monotonic() > deadline or self._stop.is_set():
+                    raise
+                time.sleep(0.1)
         up.settimeout(0.2)
         buf = bytearray()
         kinds = BINARY_KINDS if self.binary else TEXT_KINDS

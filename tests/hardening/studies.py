@@ -440,10 +440,39 @@ def receiver_garbage(
 _NATNET_GROUP = "239.255.42.99"
 
 
+class _CaptureTimes:
+    """Every frame and markers message a receiver publishes, by publish time (a lossless
+    consumer of its bus endpoint): rates by when the receiver sent them, not when read here
+    (some receivers take capture times from the stream's own clock)."""
+
+    def __init__(self, endpoint: str) -> None:
+        from livemocap.bus.subscriber import LosslessSubscriber
+
+        self.sub = LosslessSubscriber(endpoint)
+        self.times: dict[str, list[int]] = {}
+
+    def poll(self, timeout: float) -> None:
+        from livemocap.bus.protocol import Frame, Markers
+        from livemocap.bus.subscriber import Received
+
+        for ev in self.sub.poll(timeout=timeout):
+            if isinstance(ev, Received) and isinstance(ev.message, Frame | Markers):
+                m = ev.message
+                key = f"{m.subject}/{'frame' if isinstance(m, Frame) else 'markers'}"
+                self.times.setdefault(key, []).append(m.publish_ns)
+
+    def rates(self, t0_ns: int, t1_ns: int) -> dict[str, float]:
+        """Messages per second of each stream published in [t0_ns, t1_ns) (realtime ns)."""
+        span = (t1_ns - t0_ns) / 1e9
+        return {k: sum(1 for t in v if t0_ns <= t < t1_ns) / span for k, v in self.times.items()}
+
+    def close(self) -> None:
+        self.sub.close()
+
+
 def _receiver_port(
     work: Path, port: str, bvh: Path, count: int, per_second: float, seed: int
 ) -> dict[str, Any]:
-    from livemocap.bus.subscriber import LatestSubscriber
     from tests.hardening.receivers import AxisRelay, datagrams
     from tests.hardening.sockets import listeners
 
@@ -491,7 +520,7 @@ def _receiver_port(
         procs.append(proc)
         return proc
 
-    sub = LatestSubscriber(bus)
+    tap = _CaptureTimes(bus)
     result: dict[str, Any] = {"garbage_sent": count}
     try:
         server_first = proto == "natnet" or relay is not None
@@ -506,37 +535,25 @@ def _receiver_port(
             time.sleep(2.0)  # bound before the first datagram
             fake = start(["fake-capture", *fake_args], fake_err)
 
-        def counts() -> dict[str, int]:
-            out = {f"{s.subject}/frame": s.frames for s in sub.subjects() if s.frames}
-            out.update({f"{s.subject}/markers": s.marker_frames for s in sub.subjects()
-                        if s.marker_frames})  # fmt: skip
-            return out
-
         deadline = time.monotonic() + 30
-        while not any(counts().values()):
+        while not tap.times:
             if time.monotonic() > deadline or ingest.poll() is not None:
                 raise RuntimeError(f"{port}: no real frames reached the bus")
-            sub.poll(timeout=0.05)
+            tap.poll(0.05)
         if target is None and relay is None:  # the NatNet command socket, bound to port 0
             socks = [x for x in listeners([ingest.pid]) if x.proto == "udp"]
             target = next(("127.0.0.1", x.port) for x in socks if x.address == "127.0.0.1")
-
-        def window(seconds: float) -> dict[str, float]:
-            c0, t0 = counts(), time.monotonic()
-            end = t0 + seconds
-            while time.monotonic() < end:
-                sub.poll(timeout=0.02)
-            c1, dt = counts(), time.monotonic() - t0
-            return {s: (n - c0.get(s, 0)) / dt for s, n in c1.items()}
-
-        before = window(1.5)
-        c0, t0 = counts(), time.monotonic()
+        tb = time.time_ns()
+        end = time.monotonic() + 1.5
+        while time.monotonic() < end:
+            tap.poll(0.02)
+        t0_rt, t0 = time.time_ns(), time.monotonic()
         kinds: dict[str, int] = {}
         if relay is not None:
             relay.start_garbage()
             deadline = time.monotonic() + 60
             while relay.garbage_sent < count and time.monotonic() < deadline:
-                sub.poll(timeout=0.02)
+                tap.poll(0.02)
             kinds = dict(relay.garbage)
         else:
             assert target is not None
@@ -549,13 +566,17 @@ def _receiver_port(
                     kinds[kind] = kinds.get(kind, 0) + 1
                     s.sendto(data, target)
                     if k % 20 == 19:
-                        sub.poll()
+                        tap.poll(0.0)
                         time.sleep(max(0.0, t0 + (k + 1) / per_second - time.monotonic()))
-        end = time.monotonic() + 0.5
+        # The window covers the injection and at least 1.5 s (short injections, loaded CI).
+        end = max(time.monotonic() + 0.1, t0 + 1.5)
         while time.monotonic() < end:
-            sub.poll(timeout=0.02)
-        c1, dt = counts(), time.monotonic() - t0
-        during = {s: (n - c0.get(s, 0)) / dt for s, n in c1.items()}
+            tap.poll(0.02)
+        t1_rt, dt = time.time_ns(), time.monotonic() - t0
+        time.sleep(0.3)
+        tap.poll(0.0)  # frames published in the window but still on their way
+        before = tap.rates(tb, t0_rt)
+        during = tap.rates(t0_rt, t1_rt)
         fake.terminate()
         fake_out, _ = fake.communicate(timeout=30)
         time.sleep(0.5)  # the last real frames reach the receiver
@@ -581,7 +602,7 @@ def _receiver_port(
             }
         )
     finally:
-        sub.close()
+        tap.close()
         if relay is not None:
             relay.stop()
         for proc in procs:

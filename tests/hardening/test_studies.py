@@ -46,8 +46,9 @@ def test_garbage_at_every_receiver_port_is_all_counted(tmp_path: Path) -> None:
             assert p["relay"]["frames"] == p["real_frames_published"] > 0, (port, p)
         elif not port.startswith("natnet"):
             assert p["fake_capture"]["frames"] == p["real_frames_published"] > 0, (port, p)
+        # Rates over 1.5 s windows, four ports at a time on a small machine: a loose bound.
         for subject, before in p["rate_before"].items():
-            assert p["rate_during"][subject] > 0.7 * before, (port, subject, p)
+            assert p["rate_during"][subject] > 0.5 * before, (port, subject, p)
 
 
 @pytest.mark.timeout(180)
