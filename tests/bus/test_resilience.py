@@ -237,9 +237,7 @@ def bad_messages(joints: int, seed: int) -> list[tuple[str, bytes]]:
         out.append(("length", frame("short", joints - 1, i)))
     for i in range(20):
         body = [1, sid, 9, i, 1, 1, "realtime", bytes(12), bytes(16 * (P.MAX_JOINTS + 1)), None]
-        out.append(
-            ("too-many-joints", b"lm/frame/huge/" + msgpack.packb(body, use_bin_type=True))
-        )
+        out.append(("too-many-joints", b"lm/frame/huge/" + msgpack.packb(body, use_bin_type=True)))
     for i in range(30):
         data = frame("typed", joints, i)
         off = len(b"lm/frame/typed/")
