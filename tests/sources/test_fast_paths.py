@@ -392,6 +392,33 @@ def test_vmc_learnt_layouts_match_the_general_path(rng: np.random.Generator) -> 
     assert sum(hits) > 0.5 * len(hits)
 
 
+def test_vmc_unusual_forms_are_not_learnt_wrongly(rng: np.random.Generator) -> None:
+    """Valid but unusual datagrams: a float64 time, two OK messages, float64 bone values."""
+    pair = Pair(lambda sink: VmcReceiver(sink, port=0))
+    try:
+        for f in range(6):
+            q = [float(v) for v in random_quats(rng, 1)[0]]
+            d64 = encode_message("/VMC/Ext/T", [])[:-4] + b",d\0\0" + struct.pack(">d", f / 60)
+            bone64 = b"/VMC/Ext/Bone/Pos\0\0\0,sddddddd\0\0\0Hips\0\0\0\0" + struct.pack(
+                ">7d", 0.1 * f, 1.0, 0.0, *q
+            )
+            for msgs in (
+                [d64, encode_message("/VMC/Ext/Bone/Pos", ["Spine", 0.0, 0.1 * f, 0.0, *q])],
+                [
+                    encode_message("/VMC/Ext/OK", [f % 2]),
+                    encode_message("/VMC/Ext/OK", [1]),
+                    encode_message("/VMC/Ext/Bone/Pos", ["Hips", 0.0, 1.0 + f, 0.0, *q]),
+                ],
+                [bone64],
+            ):
+                pair.feed(encode_bundle(msgs))
+        pair.check()
+        assert pair.rxs[0].stats.frames == 18 and pair.rxs[0].stats.dropped_total == 0
+        assert pair.rxs[0].sender_time == pair.rxs[1].sender_time  # type: ignore[attr-defined]
+    finally:
+        pair.close()
+
+
 def test_vmc_truncated_datagrams_are_dropped_alike(rng: np.random.Generator) -> None:
     pair = Pair(lambda sink: VmcReceiver(sink, port=0))
     try:

@@ -273,8 +273,12 @@ class VmcReceiver(Receiver):
                 rows.append(self._index[name])
                 floats.extend(words[:7])
             elif address == "/VMC/Ext/OK":
+                if loaded is not None:
+                    return  # each one may reload the model: the general path's business
                 loaded = int(m.args[0])  # type: ignore[arg-type]
             elif address == "/VMC/Ext/T":
+                if m.tags != ",f":
+                    return  # e.g. a float64 time: not a float32 word
                 time_word = words[0]
             else:
                 ignored += 1
