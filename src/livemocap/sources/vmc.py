@@ -244,7 +244,12 @@ class VmcReceiver(Receiver):
         self._apply(bones, table, updates)
         self._publish(now)
         if self.fast and len(self._layouts) < _MAX_LAYOUTS:
-            self._learn(data)
+            try:
+                self._learn(data)
+            except (ValueError, KeyError, IndexError):  # pragma: no cover - defensive
+                # Only an optimisation: a layout that cannot be read is not learnt (the data
+                # was already applied by the general path, which checked it).
+                log.debug("vmc: datagram layout not learnt", exc_info=True)
 
     def _learn(self, data: bytes) -> None:
         """Remember the layout of ``data``, a datagram the general path has just applied.
