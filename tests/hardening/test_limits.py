@@ -411,3 +411,28 @@ def test_serve_applies_the_config_limits_to_its_broker(tmp_path: Path) -> None:
     finally:
         serve.terminate()
         serve.wait(30)
+
+
+def test_a_refused_curve_handshake_is_not_taken_for_a_dropped_connection(tmp_path: Path) -> None:
+    # libzmq does not reconnect after a refused key either; that one must not be re-connected
+    # (every 0.3 s, with a warning) as if a message over the ceiling had closed it.
+    from livemocap.bus.security import BusSecurity, generate_keypair
+
+    keys, allowed = tmp_path / "keys", tmp_path / "allowed"
+    for name in ("broker", "friend", "stranger"):
+        generate_keypair(keys, name)
+    allowed.mkdir(mode=0o700)
+    (allowed / "friend.key").write_bytes((keys / "friend.key").read_bytes())
+    front, back = f"tcp://127.0.0.1:{free_port()}", f"tcp://127.0.0.1:{free_port()}"
+    server = BusSecurity(secret_key=keys / "broker.key_secret", authorized_keys=allowed)
+    with Broker(front, back, security=server) as broker:
+        client = BusSecurity(
+            secret_key=keys / "stranger.key_secret", server_key=keys / "broker.key"
+        )
+        with LatestSubscriber(back, security=client) as sub:
+            end = time.monotonic() + 2.0
+            while time.monotonic() < end:
+                broker.step(0.02)
+                sub.poll(timeout=0.02)
+            assert sub.stats.handshake_failures >= 1
+            assert sub.stats.dropped_connections == 0

@@ -185,10 +185,12 @@ class ConnectionMonitor:
                 if value in self._ready:
                     self._ready.discard(value)
                     self.disconnects += 1
+                    # Only an established connection: one whose handshake failed (a refused
+                    # CURVE key) is not reconnected by libzmq either, and must stay that way.
+                    if ev["endpoint"] in self._connects:
+                        self._lost[ev["endpoint"]] = time.monotonic()
                 elif value in self._pending:
                     self._pending.remove(value)
-                if ev["endpoint"] in self._connects:
-                    self._lost[ev["endpoint"]] = time.monotonic()
             elif event & self._FAILED:
                 self.handshake_failures += 1
         if self._lost:
