@@ -87,6 +87,33 @@ def test_bus_sink_publishes_a_skeleton_once_per_content_and_watches_staleness() 
         assert sink.stats.skeletons == 2 and sink.stats.frames == 2
 
 
+def test_bus_sink_frames_publishes_several_subjects_or_none() -> None:
+    sk = make_skeleton(5, units="m")
+    with bus_pair() as bp:
+        sink = sink_for(bp, stale_after=0.5)
+        sink.skeleton("a", sk)
+        sink.skeleton("b", sk)
+        sink.skeleton("c", make_skeleton(4, units="m"))
+        rot = np.tile([1.0, 0, 0, 0], (2, 5, 1))
+        trans = np.tile(sk.offsets, (2, 1, 1))
+        trans[1, 0] = [1.0, 2.0, 3.0]
+        with pytest.raises(SourceError):
+            sink.frames(["a", "nobody"], rot, trans)
+        with pytest.raises(DatagramError):
+            sink.frames(["a", "c"], rot, trans)  # c has 4 nodes
+        with pytest.raises(DatagramError):
+            sink.frames(["a", "b"], rot, trans[:, :4])
+        assert sink.stats.frames == 0  # nothing published by a failed call
+        sink.frames(["a", "b"], rot, trans, now_ns=1_000_000_000)
+        assert sink.check_stale(1_600_000_000) == ["a", "b"]
+        sink.frames(["a", "b"], rot, trans, now_ns=2_000_000_000)
+        assert not sink.is_stale("a") and sink.stats.resumes == 2
+        got = bp.drain(1.0, until=lambda g: len(g.frames) == 4)
+        assert [f.subject for f in got.frames] == ["a", "b", "a", "b"]
+        np.testing.assert_allclose(got.frames[1].translations[0], [1.0, 2.0, 3.0])
+        assert sink.stats.frames == 4
+
+
 def test_oversized_and_foreign_datagrams_are_counted_not_fatal() -> None:
     with bus_pair() as bp:
         rx = MvnReceiver(sink_for(bp), port=0)

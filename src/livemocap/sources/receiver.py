@@ -677,12 +677,16 @@ class BusSink:
             translations: (S, J, 3) local translations in metres.
         """
         n = rotations.shape[1]
+        if rotations.shape[2:] != (4,) or translations.shape != (len(subjects), n, 3):
+            raise DatagramError(
+                "malformed", f"poses {rotations.shape} and {translations.shape} do not match"
+            )
         states = []
         for subject in subjects:
             st = self._subjects.get(subject)
             if st is None or not st.skeleton_id:
                 raise SourceError(f"no skeleton was published for {subject!r} before its frame")
-            if st.n_joints != n or rotations.shape[2:] != (4,) or translations.shape[1:] != (n, 3):
+            if st.n_joints != n:
                 raise DatagramError(
                     "malformed", f"{subject!r}: pose of {n} joints for a skeleton of {st.n_joints}"
                 )
