@@ -243,6 +243,7 @@ def _decode(data: bytes) -> tuple[float, float, list[RokokoActor], NDArray[np.fl
     # Every actor's numbers in one list: one type check and one conversion per datagram.
     vals: list[Any] = []
     add = vals.extend
+    pos_xyz, rot_wxyz = _POS_XYZ, _ROT_WXYZ  # locals: looked up once, not per joint
     for a in actors_raw:
         if type(a) is not dict:
             raise DatagramError("malformed", "an actor must be an object")
@@ -261,8 +262,8 @@ def _decode(data: bytes) -> tuple[float, float, list[RokokoActor], NDArray[np.fl
         start = len(vals)
         try:
             for jd in getter(body):
-                add(_POS_XYZ(jd["position"]))
-                add(_ROT_WXYZ(jd["rotation"]))
+                add(pos_xyz(jd["position"]))
+                add(rot_wxyz(jd["rotation"]))
         except (KeyError, TypeError):
             del vals[start:]
         if len(vals) - start != 7 * len(joints):
