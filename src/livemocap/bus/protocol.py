@@ -111,6 +111,9 @@ MAX_TOPICS = 65536
 
 TOPIC_ROOT = b"lm/"
 _MAX_KIND_BYTES = 16
+# find() bounds of the kind's and the subject's closing "/" (precomputed for the hot path).
+_KIND_END = 4 + _MAX_KIND_BYTES
+_SUBJECT_SPAN = 2 + MAX_SUBJECT_BYTES
 
 #: Every message kind of protocol 1.0.
 KINDS = ("skeleton", "frame", "markerset", "markers", "hello", "stats", "control", "reply")
@@ -200,6 +203,11 @@ class Limits:
     max_subject_bytes: int = MAX_SUBJECT_BYTES
     max_name_bytes: int = MAX_NAME_BYTES
     max_text_bytes: int = MAX_TEXT_BYTES
+    # Topic bytes -> (kind, subject) of topics that passed these limits: one dict lookup per
+    # message, and the subject length is checked only for a topic not seen before.
+    _topics: dict[bytes, tuple[str, str]] = field(
+        default_factory=dict, init=False, compare=False, repr=False
+    )
 
     def __post_init__(self) -> None:
         problems = self.problems({f: getattr(self, f) for f in _LIMIT_FIELDS})
@@ -249,7 +257,7 @@ def merge_limits(
         ConfigError: a value is out of its range (above the protocol's ceiling, say).
     """
     base = limits or DEFAULT_LIMITS
-    changes = {
+    changes: dict[str, Any] = {
         k: v
         for k, v in (
             ("max_message_bytes", max_message_bytes),
@@ -610,8 +618,6 @@ Message: TypeAlias = (
 
 _TOPIC_CACHE: dict[tuple[str, str], bytes] = {}
 _SUBJECT_CACHE: dict[bytes, str] = {}
-# Topic bytes -> (kind, subject) of topics already validated: one dict lookup per message.
-_PARSED_TOPICS: dict[bytes, tuple[str, str]] = {}
 _CACHE_LIMIT = 4096
 # How far past the subject limit split_topic looks for the '/' of an over-long subject.
 _LONG_SUBJECT_SEARCH = 4096
@@ -1205,9 +1211,12 @@ def _scalars(v: object, what: str, lim: Limits) -> dict[str, Scalar]:
 
 
 def _decode_frame(subject: str, body: list[Any], lim: Limits) -> Frame:
-    if len(body) < 10:
-        raise _schema(f"frame body has {len(body)} fields, needs 10")
-    _, sid, source, seq, tc, tp, clock, root, rot, trans = body[:10]
+    if len(body) != 10:
+        if len(body) < 10:
+            raise _schema(f"frame body has {len(body)} fields, needs 10")
+        body = body[:10]  # a newer minor version's extra fields
+    # Unpacked from the list itself: a slice would copy it, for every frame.
+    _, sid, source, seq, tc, tp, clock, root, rot, trans = body
     # One combined test on the hot path; the field-by-field checks below only run to say
     # what is wrong.
     if not (
@@ -1537,35 +1546,33 @@ def decode(
     cap = limits.max_message_bytes if max_bytes is None else max_bytes
     if len(message) > cap:
         raise MessageError("size", f"message of {len(message)} bytes exceeds {cap} bytes")
-    i = message.find(b"/", 3, 4 + _MAX_KIND_BYTES)
-    j = message.find(b"/", i + 1, i + 2 + MAX_SUBJECT_BYTES) if i > 3 else -1
-    known = _PARSED_TOPICS.get(message[: j + 1]) if j > 0 else None
+    i = message.find(b"/", 3, _KIND_END)
+    j = message.find(b"/", i + 1, i + _SUBJECT_SPAN) if i > 3 else -1
+    topics = limits._topics
+    known = topics.get(message[: j + 1]) if j > 0 else None
     if known is None:
         kind, subject, offset = split_topic(message)
-        if len(_PARSED_TOPICS) >= _CACHE_LIMIT:
-            _PARSED_TOPICS.clear()
-        _PARSED_TOPICS[message[:offset]] = (kind, subject)
-        j = offset - 1
+        n = offset - i - 2  # the subject's bytes
+        if n > limits.max_subject_bytes:
+            raise MessageError(
+                "subject-too-long", f"subject of {n} bytes, the limit is {limits.max_subject_bytes}"
+            )
+        if len(topics) >= _CACHE_LIMIT:
+            topics.clear()
+        topics[message[:offset]] = (kind, subject)
     else:
         kind, subject = known
         offset = j + 1
-    if j - i - 1 > limits.max_subject_bytes:
-        raise MessageError(
-            "subject-too-long",
-            f"subject of {j - i - 1} bytes, the limit is {limits.max_subject_bytes}",
-        )
     try:
+        # raw=False, use_list=True, strict_map_key=True and timestamp=0 are msgpack 1.x's own
+        # defaults (pyproject requires >= 1.0), and a bin is bounded by the buffer, which is at
+        # most ``cap`` bytes: only the limits that differ are passed (each keyword costs time).
         body = msgpack.unpackb(
             memoryview(message)[offset:],
-            raw=False,
-            use_list=True,
-            strict_map_key=True,
             max_str_len=MAX_TEXT_BYTES,
-            max_bin_len=cap,
             max_array_len=MAX_LIST_LEN,
             max_map_len=MAX_MAP_LEN,
             max_ext_len=0,
-            timestamp=0,
         )
     except _UNPACK_ERRORS as exc:
         if "max_str_len" in str(exc):
