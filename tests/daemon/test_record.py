@@ -172,10 +172,11 @@ def test_backlog_is_written_in_bounded_batches(tmp_path: Path) -> None:
                 sizes.clear()
                 got = 0
                 deadline = time.monotonic() + 10
+                # Everything queued comes out (other messages, hello or stats, may come too).
                 while got < n and time.monotonic() < deadline:
                     got += rec.poll(0.05)
         finally:
             rec.close()
-    assert got == n
+    assert got >= n
     assert max(sizes) <= BATCH_MESSAGES and len(sizes) >= 4
     assert session_clip(read_session(out), "w").n_frames == n

@@ -436,3 +436,41 @@ def test_a_refused_curve_handshake_is_not_taken_for_a_dropped_connection(tmp_pat
                 sub.poll(timeout=0.02)
             assert sub.stats.handshake_failures >= 1
             assert sub.stats.dropped_connections == 0
+
+
+@pytest.mark.timeout(60)
+def test_record_flags_reach_the_recorders_subscriber(tmp_path: Path) -> None:
+    from livemocap.formats.session import read_session
+
+    front, back = f"ipc://{tmp_path}/f", f"ipc://{tmp_path}/b"
+    out = tmp_path / "low.lmrec"
+    with running(BrokerProcess(front, back)):
+        rec = subprocess.Popen(
+            livemocap("record", str(out), "--endpoint", back, "--max-joints", "8",
+                      "--max-subject-bytes", "8"),
+            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+        )  # fmt: skip
+        sub = LatestSubscriber(back)
+        ctx: zmq.Context[Any] = zmq.Context()
+        pub = ctx.socket(zmq.PUB)
+        pub.connect(front)
+        try:
+            _connected(pub, sub)
+            time.sleep(1.5)  # the recorder's subscription is up (it starts slower)
+            sid = make_skeleton(8, seed=1).content_id()
+            for m in (_skeleton_message("good", 8), _skeleton_message("nine", 9),
+                      _skeleton_message("ninechars", 4), _frame("good", sid, 8, 0)):  # fmt: skip
+                pub.send(m)
+            time.sleep(1.0)
+        finally:
+            pub.close(0)
+            ctx.term()
+            sub.close()
+            rec.terminate()
+            _, err = rec.communicate(timeout=30)
+    assert rec.returncode == 0, err
+    topics = {r.payload.split(b"/")[1] + b"/" + r.payload.split(b"/")[2]
+              for r in read_session(out).messages()}  # fmt: skip
+    assert b"skeleton/good" in topics and b"frame/good" in topics
+    assert b"skeleton/nine" not in topics and b"skeleton/ninechars" not in topics
+    assert b"too-many-joints" in err and b"subject-too-long" in err

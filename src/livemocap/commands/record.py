@@ -8,7 +8,12 @@ import signal
 from pathlib import Path
 from typing import Any
 
-from livemocap.commands.bus import add_security_options, security_from_args
+from livemocap.commands.bus import (
+    add_limit_options,
+    add_security_options,
+    limits_from_args,
+    security_from_args,
+)
 
 log = logging.getLogger("livemocap.record")
 
@@ -32,6 +37,7 @@ def register(sub: Any) -> None:
         help=f"broker consumer endpoint (default {DEFAULT_CONSUMER_ENDPOINT})",
     )
     p.add_argument("--duration", type=float, help="stop after this many seconds")
+    add_limit_options(p)
     add_security_options(p, bind=False, connect=True)
     p.set_defaults(func=run)
 
@@ -46,6 +52,7 @@ def run(args: argparse.Namespace) -> int:
         args.endpoint or [DEFAULT_CONSUMER_ENDPOINT],
         subjects=args.subject,
         security=security_from_args(args),
+        limits=limits_from_args(args),
     )
 
     def _stop(signum: int, frame: object) -> None:

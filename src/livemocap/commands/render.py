@@ -12,7 +12,12 @@ import signal
 from pathlib import Path
 from typing import Any
 
-from livemocap.commands.bus import add_security_options, security_from_args
+from livemocap.commands.bus import (
+    add_limit_options,
+    add_security_options,
+    limits_from_args,
+    security_from_args,
+)
 
 __all__ = ["register", "run"]
 
@@ -135,6 +140,7 @@ def register(sub: Any) -> None:
     p.add_argument("--no-hud", action="store_true", help="hide the HUD")
     p.add_argument("--no-skeleton", action="store_true", help="hide the skeleton overlay")
     p.add_argument("--marker-labels", action="store_true", help="label markers")
+    add_limit_options(p)
     add_security_options(p, bind=False, connect=True)
     p.set_defaults(func=run)
 
@@ -189,6 +195,7 @@ def run(args: argparse.Namespace) -> int:
             subjects=args.subject,
             stale_after=args.stale_after,
             security=security_from_args(args),
+            limits=limits_from_args(args),
         )
         feed.endpoint = ",".join(endpoints)
     options = RunOptions(

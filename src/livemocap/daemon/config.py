@@ -148,10 +148,20 @@ class RecorderConfig:
         stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime(now))
         return Path(self.path.replace("{name}", self.name).replace("{time}", stamp))
 
-    def command(self, bus: BusConfig, out: Path, python: str = sys.executable) -> list[str]:
-        """The child process command line that runs this recorder against ``bus``."""
+    def command(
+        self,
+        bus: BusConfig,
+        out: Path,
+        python: str = sys.executable,
+        limits: Limits = DEFAULT_LIMITS,
+    ) -> list[str]:
+        """The child process command line that runs this recorder against ``bus`` (with the
+        ``limits`` that differ from the protocol's as ``--max-*`` options)."""
         cmd = [python, "-m", "livemocap", "record", str(out), "--endpoint", bus.backend[0]]
         cmd += bus.client_args()
+        for name in Limits.fields():
+            if name != "max_topics" and getattr(limits, name) != getattr(DEFAULT_LIMITS, name):
+                cmd += ["--" + name.replace("_", "-"), str(getattr(limits, name))]
         for s in self.subjects:
             cmd += ["--subject", s]
         return cmd

@@ -18,7 +18,7 @@ from pathlib import Path
 import msgpack
 
 from livemocap.bus.endpoints import DEFAULT_CONSUMER_ENDPOINT
-from livemocap.bus.protocol import PROTOCOL_VERSION
+from livemocap.bus.protocol import PROTOCOL_VERSION, Limits
 from livemocap.bus.security import BusSecurity
 from livemocap.bus.subscriber import Gap, LosslessSubscriber, Received, SourceChanged
 from livemocap.formats.session import RECORD_MESSAGE, RECORD_NOTE, SessionWriter
@@ -51,6 +51,8 @@ class Recorder:
         subjects: only these subjects (default: everything).
         security: bus security settings.
         fsync_interval: seconds between fsyncs.
+        limits: the subscriber's resource limits (default the protocol's); what breaks them is
+            dropped and counted, never recorded.
     """
 
     def __init__(
@@ -61,6 +63,7 @@ class Recorder:
         subjects: Sequence[str] | None = None,
         security: BusSecurity | None = None,
         fsync_interval: float = 1.0,
+        limits: Limits | None = None,
     ) -> None:
         self.path = Path(path)
         self.stats = RecorderStats()
@@ -69,7 +72,9 @@ class Recorder:
             self.path, protocol=PROTOCOL_VERSION, fsync_interval=fsync_interval
         )
         try:
-            self._sub = LosslessSubscriber(endpoints, subjects=subjects, security=security)
+            self._sub = LosslessSubscriber(
+                endpoints, subjects=subjects, security=security, limits=limits
+            )
         except BaseException:
             self._writer.close()
             raise

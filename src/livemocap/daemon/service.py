@@ -203,7 +203,7 @@ class Service:
             out = _unique(rec.output())
             out.parent.mkdir(parents=True, exist_ok=True)
             child.outputs.append(out)
-            return rec.command(bus, out)
+            return rec.command(bus, out, limits=self.config.limits)
 
         child.command = command
         return child

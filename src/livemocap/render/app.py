@@ -973,12 +973,15 @@ class BusFeed:
         subjects: Sequence[str] | None = None,
         stale_after: float = 1.0,
         security: Any = None,
+        limits: Any = None,
     ) -> BusFeed:
-        """Subscribe to ``endpoint`` (a broker's consumer side, or a publisher bound there)."""
+        """Subscribe to ``endpoint`` (a broker's consumer side, or a publisher bound there);
+        ``limits``: the subscriber's :class:`~livemocap.bus.protocol.Limits` (default the
+        protocol's)."""
         from livemocap.bus.subscriber import LatestSubscriber
 
         sub = LatestSubscriber(
-            endpoint, subjects=subjects, stale_after=stale_after, security=security
+            endpoint, subjects=subjects, stale_after=stale_after, security=security, limits=limits
         )
         return cls(sub, endpoint if isinstance(endpoint, str) else ",".join(endpoint))
 
