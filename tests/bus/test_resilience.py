@@ -123,7 +123,7 @@ def test_sequence_gaps_are_reported_exactly(eps: tuple[str, str]) -> None:
                     seqs.append(e.message.seq)
         pub.send("quit")
     src = ready["source"]
-    assert sub.gaps == [
+    assert list(sub.gaps) == [
         Gap("frame", "alice", src, 10, 12),
         Gap("frame", "alice", src, 150, 151),
         Gap("frame", "alice", src, 200, 200),

@@ -62,6 +62,9 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
+#: Gaps a :class:`LosslessSubscriber` keeps in its ``gaps`` list.
+KEPT_GAPS = 1000
+
 _KNOWN_SKELETONS = 64  # recent skeletons remembered by id, for frames still in flight
 _PENDING_SUBJECTS = 64  # streams that may hold frames waiting for their skeleton at once
 
@@ -802,8 +805,9 @@ class LosslessSubscriber(_Subscriber):
             max_subjects=max_subjects,
             limits=limits,
         )
-        #: Every gap seen so far, in order.
-        self.gaps: list[Gap] = []
+        #: The last :data:`KEPT_GAPS` gaps seen, oldest first (all of them are counted in
+        #: ``stats.gaps``; a recorder running for days must not keep every one).
+        self.gaps: deque[Gap] = deque(maxlen=KEPT_GAPS)
 
     def poll(self, timeout: float = 0.0, max_messages: int = 10_000) -> list[Event]:
         """Read up to ``max_messages`` queued messages (waiting up to ``timeout`` s for one).

@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import struct
 import time
 from collections.abc import Mapping, Sequence
 from typing import Any
 
 import zmq
-from zmq.utils.monitor import recv_monitor_message
 
 from livemocap.bus.security import BusSecurity, apply_curve, check_endpoint
 from livemocap.errors import BusError
@@ -18,9 +18,11 @@ __all__ = ["ConnectionMonitor", "open_socket"]
 
 log = logging.getLogger(__name__)
 
-#: Reconnect quickly after a peer restarts, but back off to 1 s while it stays away.
+#: Reconnect quickly after a peer restarts, backing off to 250 ms while it stays away: a
+#: restarted broker is back in about half a second, and a longer back-off would add most of a
+#: second to every consumer's and producer's recovery (an attempt costs nothing on loopback).
 RECONNECT_IVL_MS = 100
-RECONNECT_IVL_MAX_MS = 1000
+RECONNECT_IVL_MAX_MS = 250
 #: ZMTP heartbeats notice a dead peer whose host vanished without closing TCP.
 HEARTBEAT_IVL_MS = 1000
 HEARTBEAT_TIMEOUT_MS = 3000
@@ -166,12 +168,14 @@ class ConnectionMonitor:
         before = len(self._ready)
         while True:
             try:
-                ev = recv_monitor_message(self.socket, zmq.NOBLOCK)
+                ev = _monitor_event(self.socket.recv_multipart(zmq.NOBLOCK))
             except zmq.Again:
                 break
             except zmq.ZMQError:  # monitor closed under us (socket closing)
                 break
-            event, value = int(ev["event"]), int(ev["value"])
+            if ev is None:
+                continue
+            event, value = ev["event"], ev["value"]
             if event in (zmq.EVENT_CONNECT_RETRIED, zmq.EVENT_CONNECT_DELAYED):
                 self._lost.pop(ev["endpoint"], None)  # libzmq reconnects by itself
             elif event in (zmq.EVENT_CONNECTED, zmq.EVENT_ACCEPTED):
@@ -223,3 +227,16 @@ class ConnectionMonitor:
         with contextlib.suppress(zmq.ZMQError):
             self._sock.disable_monitor()
         self.socket.close(0)
+
+
+def _monitor_event(frames: list[bytes]) -> dict[str, Any] | None:
+    """One ZeroMQ monitor event: ``{"event", "value", "endpoint"}``, or None if malformed.
+
+    The layout (zmq_socket_monitor, version 1): a frame of a native-endian uint16 event id and
+    int32 value, then the endpoint. Parsed here rather than with ``zmq.utils.monitor``, whose
+    import pulls in asyncio (a tenth of a second at every process start).
+    """
+    if len(frames) != 2 or len(frames[0]) != 6:
+        return None
+    event, value = struct.unpack("=Hi", frames[0])
+    return {"event": event, "value": value, "endpoint": frames[1]}

@@ -89,7 +89,7 @@ class SourceConfig:
     control: str | None = None
     protocol: str | None = None
     args: tuple[str, ...] = ()
-    restart_delay: float = 1.0
+    restart_delay: float = 0.2
     max_restart_delay: float = 30.0
 
     def command(self, bus: BusConfig, python: str = sys.executable) -> list[str]:
@@ -448,7 +448,7 @@ def _source(c: _Check, s: dict[str, Any], key: str, base: Path) -> SourceConfig 
     subjects = c.strings(s, key, "subjects")
     if stype == "replay" and len(subjects) > len(files):
         c.fail(f"{key}subjects", f"{len(subjects)} names for {len(files)} files")
-    delay = c.number(s, key, "restart_delay", 1.0, 0.05, 3600)
+    delay = c.number(s, key, "restart_delay", 0.2, 0.05, 3600)
     max_delay = c.number(s, key, "max_restart_delay", 30.0, 0.05, 86400)
     if max_delay < delay:
         c.fail(f"{key}max_restart_delay", "must be >= restart_delay")

@@ -50,7 +50,7 @@ class Child:
     name: str
     spec: SourceConfig | RecorderConfig
     command: Callable[[], list[str]]
-    initial_delay: float = 1.0
+    initial_delay: float = 0.2
     max_delay: float = 30.0
     proc: subprocess.Popen[bytes] | None = None
     state: str = "stopped"
