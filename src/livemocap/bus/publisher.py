@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import functools
 import logging
 import os
 import secrets
 import socket as _socket
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -132,6 +133,11 @@ class Publisher:
         except BaseException:
             self._terminate()
             raise
+        # The frame path sends through the backend's send: pyzmq's Python-level wrapper only
+        # handles SERVER/RADIO routing and Frame objects, and costs about a microsecond a call.
+        self._send_bytes: Callable[[bytes], Any] = functools.partial(
+            zmq.backend.Socket.send, self._sock
+        )
         self._hello_topic = topic("hello", self.name)
         self._put_hello()
 
@@ -245,7 +251,7 @@ class Publisher:
             rotations,
             translations,
         )
-        self._sock.send(data)
+        self._send_bytes(data)
         self.sent += 1
         if time.monotonic_ns() >= self._next_service:
             self.service()
