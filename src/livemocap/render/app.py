@@ -957,7 +957,7 @@ class BusFeed:
 
     Args:
         subscriber: a :class:`livemocap.bus.subscriber.LatestSubscriber` (or anything with its
-            ``poll``, ``skeleton``, ``subjects``, ``connected`` and ``stats``).
+            ``poll``, ``skeleton``, ``subjects`` and ``stats``, whose ``connected`` it shows).
         endpoint: shown on the HUD.
     """
 
@@ -1022,7 +1022,9 @@ class BusFeed:
         st = self.sub.stats
         renderer.bus_status = BusStatus(
             endpoint=self.endpoint,
-            connected=bool(self.sub.connected),
+            # The drain refreshes the connection count 20 times a second; asking the property
+            # would read the socket monitor again (a system call and an exception) every frame.
+            connected=st.connected > 0,
             rejected=int(st.rejected_total),
             missing=int(st.missing),
             superseded=int(st.superseded),
