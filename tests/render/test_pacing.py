@@ -141,3 +141,21 @@ def test_anchor_follows_the_display() -> None:
     clock.t = 12_345_678  # the swap returned here (a vsync the pacer did not know about)
     pacer.anchor(pacer.finished(wait=False))
     assert pacer.wait_latch() == 12_345_678 + 10_000_000
+
+
+def test_first_frame_and_restart_latch_at_once() -> None:
+    clock = FakeClock()
+    clock.t = 1_000_000_000
+    pacer = FramePacer(10.0, lead_s=0.002, margin_s=0.0, sleep=clock.sleep, clock=clock)
+    start = clock.t
+    deadline = pacer.wait_latch()
+    # Not a whole 100 ms interval on: the first frame's deadline is its lead away.
+    assert deadline == start + 2_000_000 and clock.t == start
+    clock.t += 1_000_000
+    pacer.finished()
+    assert pacer.wait_latch() == deadline + 100_000_000  # then the interval as usual
+    clock.t += 1_000_000
+    pacer.finished()
+    pacer.restart()
+    now = clock.t
+    assert pacer.wait_latch() - now <= pacer.lead_ns and clock.t == now

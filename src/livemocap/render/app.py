@@ -1111,6 +1111,10 @@ class _PngWriter:
             raise self._error
 
 
+#: How often a headless renderer waiting for its subjects looks again, seconds.
+_WAIT_POLL_S = 0.005
+
+
 def run(
     config: RenderConfig,
     options: RunOptions,
@@ -1192,6 +1196,12 @@ def run(
                 if writer is not None and image is not None and options.out_dir is not None:
                     writer.put(options.out_dir / f"frame_{counted:06d}.png", image)
                 counted += 1
+            elif options.headless:
+                # Waiting for subjects: look again every few ms rather than once per display
+                # interval, so the first counted frame follows readiness at once (a restarted
+                # renderer is back on screen sooner; at --fps 10 an interval is 100 ms).
+                pacer.restart()
+                time.sleep(_WAIT_POLL_S)
             if not options.headless and _window_events(surface, renderer, remote) == "quit":
                 break
             if options.frames is not None and counted >= options.frames:

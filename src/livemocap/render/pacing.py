@@ -333,7 +333,8 @@ class FramePacer:
             self._deadline = now
             return now
         if self._deadline is None:
-            self._deadline = now + self.interval_ns
+            # The first frame (or the first after restart()) is drawn at once, not an interval on.
+            self._deadline = now + self.lead_ns
         else:
             self._deadline += self.interval_ns
             if self._deadline - self.lead_ns < now:
@@ -344,6 +345,11 @@ class FramePacer:
         self._sleep_until(self._deadline - self.lead_ns)
         self._latched = self._clock()
         return self._deadline
+
+    def restart(self) -> None:
+        """Forget the schedule: the next :meth:`wait_latch` latches at once and the interval
+        counts from there (after a pause, or while polling for something to draw)."""
+        self._deadline = None
 
     def anchor(self, t_ns: int) -> None:
         """Take ``t_ns`` (monotonic ns) as the moment the last frame reached the screen, e.g. when
