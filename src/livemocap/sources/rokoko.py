@@ -59,12 +59,12 @@ _LZ4_MAGIC = b"\x04\x22\x4d\x18"
 
 def _json_loader() -> Callable[[bytes], Any]:
     # A 4-actor frame is ~14 kB of JSON: the standard library's parser alone takes about as long
-    # as the 10x rate target allows. orjson (optional) parses it several times faster; it
+    # as the 10x rate target allows. orjson (a dependency) parses it several times faster; it
     # rejects what json would accept only where json is lax (NaN literals, lone surrogates,
     # numbers past 64 bits), all of which this receiver drops as malformed anyway.
     try:
         orjson = importlib.import_module("orjson")
-    except ImportError:
+    except ImportError:  # an install without it still works, at about a third of the speed
         return json.loads
     loads: Callable[[bytes], Any] = orjson.loads
     return loads
