@@ -267,6 +267,20 @@ def _alarm(signum: int, frame: object) -> None:
     raise _Hang
 
 
+def _outcome(fn: Callable[[bytes], None], data: bytes, stats: FuzzStats) -> bool:
+    """Run ``fn(data)`` and count what happened; True (nothing counted) if the hard stop fired."""
+    try:
+        fn(data)
+        stats.accepted += 1
+    except LivemocapError:
+        stats.rejected += 1
+    except _Hang:
+        return True
+    except Exception as exc:
+        stats.crashes.append((data, f"{type(exc).__name__}: {exc}"))
+    return False
+
+
 def run_one(target: str, data: bytes, stats: FuzzStats, *, track_memory: bool = False) -> None:
     """Feed one input; record the outcome in ``stats``."""
     fn = TARGETS[target]
@@ -278,27 +292,14 @@ def run_one(target: str, data: bytes, stats: FuzzStats, *, track_memory: bool = 
         tracemalloc.start()
     t0 = time.perf_counter()
     try:
-        fn(data)
-        stats.accepted += 1
-    except LivemocapError:
-        stats.rejected += 1
-    except _Hang:
-        # The hard stop fired; a stopped or starved process (SIGSTOP, a saturated machine)
-        # trips it too, so it counts only if the input overruns a second time.
-        elapsed = time.perf_counter() - t0
-        signal.setitimer(signal.ITIMER_REAL, 10 * HANG_S)
-        try:
-            fn(data)
-            stats.accepted += 1
-        except LivemocapError:
-            stats.rejected += 1
-        except _Hang:
-            stats.hangs.append((data, elapsed))
-        except Exception as exc:
-            stats.crashes.append((data, f"{type(exc).__name__}: {exc}"))
-        return
-    except Exception as exc:
-        stats.crashes.append((data, f"{type(exc).__name__}: {exc}"))
+        if _outcome(fn, data, stats):
+            # The hard stop fired; a stopped or starved process (SIGSTOP, a saturated machine)
+            # trips it too, so it counts only if the input overruns a second time.
+            elapsed = time.perf_counter() - t0
+            signal.setitimer(signal.ITIMER_REAL, 10 * HANG_S)
+            if _outcome(fn, data, stats):
+                stats.hangs.append((data, elapsed))
+            return
     finally:
         signal.setitimer(signal.ITIMER_REAL, 0)
         signal.signal(signal.SIGALRM, old)
