@@ -28,6 +28,7 @@ the cache) wants. Frames are not parsed here: consumers validate every message t
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import secrets
@@ -212,14 +213,14 @@ class Broker:
             for prefix in _COUNTED_PREFIXES:
                 self._counter.setsockopt(zmq.SUBSCRIBE, prefix)
             # Frames and markers come to the broker even when no consumer wants them, so its
-            # stats show every stream. These subscribers are never read; with CONFLATE each
-            # keeps one message, whatever the high-water marks (and conflates its outgoing
-            # subscriptions too: hence one socket per prefix).
+            # stats show every stream: this subscriber holds their subscriptions. It is emptied
+            # after each step (a few hundred messages at most), not per frame. (A conflating
+            # socket left unread, the first design, made libzmq 4.3.5 grow by ~40 bytes per
+            # frame forwarded: 4.8 MB a minute at 8 x 240 Hz.)
+            self._keeper = self._socket(zmq.SUB, rcvhwm=_TAP_HWM // 2)
             for prefix in _COUNTED_PREFIXES:
-                keeper = self._socket(zmq.SUB, rcvhwm=1)
-                keeper.setsockopt(zmq.CONFLATE, 1)
-                keeper.setsockopt(zmq.SUBSCRIBE, prefix)
-                keeper.connect(cache_ep)
+                self._keeper.setsockopt(zmq.SUBSCRIBE, prefix)
+            self._keeper.connect(cache_ep)
             self._control_ep = control_ep
             self._control = self._socket(zmq.REQ, connect=control_ep)
             self._control.rcvtimeo = 2000
@@ -245,6 +246,12 @@ class Broker:
             ", ".join(self.backend),
             " (CURVE)" if self.security.curve else "",
         )
+
+    def _empty_keeper(self) -> None:
+        recv = self._keeper.recv
+        with contextlib.suppress(zmq.Again):
+            for _ in range(_TAP_HWM):
+                recv(zmq.NOBLOCK, copy=False)
 
     def _socket(
         self,
@@ -305,6 +312,7 @@ class Broker:
         if self._back_mon.socket in events:
             self._back_mon.poll()
         self._count(_TAP_HWM)
+        self._empty_keeper()
         now = time.monotonic_ns()
         if self._probe_every_ns and not self._probing and now >= self._next_probe:
             # The queue was just emptied: the next frame to arrive is fresh.
