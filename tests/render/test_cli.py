@@ -127,20 +127,30 @@ def test_replay_bus_headless_renderer(tmp_path: Path) -> None:
         shutil.rmtree(d, ignore_errors=True)
 
 
-def test_sigterm_stops_cleanly(tmp_path: Path) -> None:
-    """Without --frames the renderer runs until stopped; SIGTERM still writes the stats."""
+@pytest.mark.parametrize("how", ["sigterm", "sigint-inherited-ignored"])
+def test_sigterm_stops_cleanly(tmp_path: Path, how: str) -> None:
+    """Without --frames the renderer runs until stopped; SIGTERM still writes the stats. So
+    does SIGINT when the renderer inherited it ignored (a shell's background job): Python then
+    installs no KeyboardInterrupt handler, and the renderer ran on until SIGKILL."""
+    import signal
+
     out, stats_path = tmp_path / "f", tmp_path / "s.json"
+
+    def ignore_sigint() -> None:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+
     p = subprocess.Popen(
         [sys.executable, "-m", "livemocap", "render", "--headless", "--no-bus", "--size",
          "64x48", "--fps", "30", "--out", str(out), "--stats", str(stats_path)],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        preexec_fn=ignore_sigint if how != "sigterm" else None,
     )  # fmt: skip
     try:
         deadline = time.monotonic() + 30
         while not list(out.glob("*.png")) and time.monotonic() < deadline:
             time.sleep(0.05)
         assert list(out.glob("*.png")), "no frame written"
-        p.terminate()
+        p.send_signal(signal.SIGTERM if how == "sigterm" else signal.SIGINT)
         _, err = p.communicate(timeout=20)
     finally:
         if p.poll() is None:

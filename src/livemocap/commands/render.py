@@ -216,6 +216,9 @@ def run(args: argparse.Namespace) -> int:
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGTERM, _terminate)
+    # SIGINT too, explicitly: a process started in the background by a shell inherits SIGINT
+    # ignored, and Python then installs no KeyboardInterrupt handler of its own.
+    signal.signal(signal.SIGINT, _terminate)
     remote = None
     if not args.headless and str(args.control).lower() not in ("", "none"):
         from livemocap.render.remote import ReplayRemote
