@@ -40,6 +40,12 @@ LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 
 
+#: A failed child's first restart comes after this many seconds, doubling on each failure...
+DEFAULT_RESTART_DELAY_S = 0.2
+#: ...up to this many.
+DEFAULT_MAX_RESTART_DELAY_S = 30.0
+
+
 @dataclass(frozen=True)
 class BusConfig:
     """The broker and how processes reach it (see :mod:`livemocap.bus`)."""
@@ -89,8 +95,8 @@ class SourceConfig:
     control: str | None = None
     protocol: str | None = None
     args: tuple[str, ...] = ()
-    restart_delay: float = 0.2
-    max_restart_delay: float = 30.0
+    restart_delay: float = DEFAULT_RESTART_DELAY_S
+    max_restart_delay: float = DEFAULT_MAX_RESTART_DELAY_S
 
     def command(self, bus: BusConfig, python: str = sys.executable) -> list[str]:
         """The child process command line that runs this source against ``bus``."""
@@ -448,8 +454,8 @@ def _source(c: _Check, s: dict[str, Any], key: str, base: Path) -> SourceConfig 
     subjects = c.strings(s, key, "subjects")
     if stype == "replay" and len(subjects) > len(files):
         c.fail(f"{key}subjects", f"{len(subjects)} names for {len(files)} files")
-    delay = c.number(s, key, "restart_delay", 0.2, 0.05, 3600)
-    max_delay = c.number(s, key, "max_restart_delay", 30.0, 0.05, 86400)
+    delay = c.number(s, key, "restart_delay", DEFAULT_RESTART_DELAY_S, 0.05, 3600)
+    max_delay = c.number(s, key, "max_restart_delay", DEFAULT_MAX_RESTART_DELAY_S, 0.05, 86400)
     if max_delay < delay:
         c.fail(f"{key}max_restart_delay", "must be >= restart_delay")
     if name is None:

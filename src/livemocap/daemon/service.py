@@ -19,7 +19,15 @@ from pathlib import Path
 
 from livemocap.bus.broker import Broker
 from livemocap.bus.security import BusSecurity
-from livemocap.daemon.config import BusConfig, Config, RecorderConfig, SourceConfig, load_config
+from livemocap.daemon.config import (
+    DEFAULT_MAX_RESTART_DELAY_S,
+    DEFAULT_RESTART_DELAY_S,
+    BusConfig,
+    Config,
+    RecorderConfig,
+    SourceConfig,
+    load_config,
+)
 from livemocap.daemon.notify import Notifier
 from livemocap.errors import LivemocapError
 
@@ -50,8 +58,8 @@ class Child:
     name: str
     spec: SourceConfig | RecorderConfig
     command: Callable[[], list[str]]
-    initial_delay: float = 0.2
-    max_delay: float = 30.0
+    initial_delay: float = DEFAULT_RESTART_DELAY_S
+    max_delay: float = DEFAULT_MAX_RESTART_DELAY_S
     proc: subprocess.Popen[bytes] | None = None
     state: str = "stopped"
     restarts: int = 0
@@ -197,7 +205,8 @@ class Service:
                 src.max_restart_delay,
             )
         rec = spec
-        child = Child("recorder", rec.name, rec, lambda: [], 1.0, 30.0)
+        # Recorders back off like sources, from the defaults (they have no settings for it).
+        child = Child("recorder", rec.name, rec, lambda: [])
 
         def command() -> list[str]:
             out = _unique(rec.output())
