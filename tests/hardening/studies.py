@@ -342,28 +342,26 @@ def garbage(
         inject_s = time.monotonic() - t0
         time.sleep(1.5)  # let the last ones arrive
         during = st.probe.window()
+
+        def send_from_new_peer(count: int, size: int) -> None:
+            # A producer of its own, so what libzmq does to its connection touches no other.
+            peer = ctx.socket(zmq.PUB)
+            peer.linger = 0
+            peer.connect(st.front)
+            time.sleep(0.5)
+            for _ in range(count):
+                peer.send(b"lm/frame/s0/" + bytes(size))
+            time.sleep(1.0)
+            peer.close()
+
         # Over the 1 MiB limit, under the sockets' 4 MiB ceiling: forwarded by the broker's
         # proxy, dropped and counted as "size" by every consumer, one by one.
-        big = ctx.socket(zmq.PUB)
-        big.linger = 0
-        big.connect(st.front)
-        time.sleep(0.5)
-        for _ in range(oversized):
-            big.send(b"lm/frame/s0/" + bytes(MAX_MESSAGE_BYTES + 1))
-        time.sleep(1.0)
+        send_from_new_peer(oversized, MAX_MESSAGE_BYTES + 1)
         after = st.probe.window()
         # Over the ceiling: libzmq at the broker's frontend discards it (and what follows it on
         # that connection for a moment); it never reaches a consumer.
-        huge = ctx.socket(zmq.PUB)
-        huge.linger = 0
-        huge.connect(st.front)
-        time.sleep(0.5)
-        for _ in range(over_ceiling):
-            huge.send(b"lm/frame/s0/" + bytes(SOCKET_MAX_MESSAGE_BYTES + 1))
-        time.sleep(1.0)
+        send_from_new_peer(over_ceiling, SOCKET_MAX_MESSAGE_BYTES + 1)
         after_ceiling = st.probe.window()
-        huge.close()
-        big.close()
         pub.close()
         ctx.term()
         stats = fetch_stats(st.back, timeout=5)

@@ -56,8 +56,9 @@ TYPE_NAMES: Final = {-1: "char", 1: "byte", 2: "int16", 4: "float"}
 #: Header word 150 (and 148) key value: 4-character event labels / label-range section present.
 HEADER_KEY: Final = 12345
 MAX_HEADER_EVENTS: Final = 18
-#: Most zero-width strings expanded per file (they hold nothing; only damaged files have many).
-_MAX_EMPTY_STRINGS = 65535
+#: Most empty values built per file: zero-width strings, and the nested lists of a parameter
+#: with a zero dimension. They hold nothing, and the file's size does not bound their number.
+_MAX_EMPTY_VALUES = 65535
 #: The user guide allows 7 dimensions; more are kept but given as a flat list.
 MAX_DIMS: Final = 7
 
@@ -337,7 +338,7 @@ class _Reader:
         self._strings: dict[int, list[str]] = {}
         # Zero-width strings take no bytes, so the file does not bound how many there are:
         # all of them together may expand to at most this many (one parameter's worth).
-        self._empty_strings_left = _MAX_EMPTY_STRINGS
+        self._empty_strings_left = _MAX_EMPTY_VALUES
 
     def error(self, message: str, offset: int | None) -> C3DError:
         return C3DError(message, path=self.path, offset=offset)
@@ -680,7 +681,7 @@ class _Reader:
 
     def plain_value(self, param: _Param) -> Any:
         dims = param.dims
-        if 0 in dims and math.prod(d for d in dims if d) > _MAX_EMPTY_STRINGS:
+        if 0 in dims and math.prod(d for d in dims if d) > _MAX_EMPTY_VALUES:
             # Nothing is stored, but nested lists of the other dimensions would still be built:
             # (0, 0, 87, 30, 93, 131) is 32 million empty lists from a 10-byte record.
             return []
