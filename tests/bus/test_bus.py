@@ -16,6 +16,7 @@ from livemocap.bus import (
     LosslessSubscriber,
     Markers,
     MarkerSet,
+    Publisher,
     Received,
     SkeletonMessage,
     Stats,
@@ -237,3 +238,31 @@ def test_slow_subscriber_stays_fresh_with_flat_memory(eps: tuple[str, str]) -> N
         assert sub.stats.missing == 0 and sub.stats.rejected_total == 0
         # Flat memory: no growth after the first second beyond allocator noise.
         assert max(rss[len(rss) // 4 :]) - rss[len(rss) // 4] < 8 * 2**20
+
+
+def test_rate_reads_the_source_rate_after_a_backlog(ipc_dir: Path) -> None:
+    """A consumer that polls late receives a backlog in one burst; its subject rate still reads
+    the 120 Hz the frames were captured at (the renderer's HUD read 189 Hz from such a burst)."""
+    ep = f"ipc://{ipc_dir}/direct"
+    sk = make_skeleton(12, seed=4)
+    dt = 1_000_000_000 // 120
+    with Publisher(ep, bind=True, announce_interval=0) as pub, LatestSubscriber(ep) as sub:
+        assert pub.wait_ready(10)
+        pub.publish_skeleton("s", sk)
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and sub.skeleton("s") is None:
+            sub.poll(timeout=0.05)
+        t0 = time.time_ns()
+        rot, root = pose(4, 0, 12)
+        for k in range(60):  # half a second of capture queued before the consumer polls
+            pub.publish_frame("s", rot, root, capture_ns=t0 + k * dt)
+        time.sleep(0.05)
+        start = time.monotonic()
+        for k in range(60, 120):  # then live at 120 Hz for half a second
+            pub.publish_frame("s", rot, root, capture_ns=t0 + k * dt)
+            sub.poll(timeout=0)
+            time.sleep(max(0.0, start + (k - 59) / 120 - time.monotonic()))
+        sub.poll(timeout=0.05)
+        st = sub.subject("s")
+        assert st is not None and st.frames == 120
+        assert 100.0 < st.rate_hz < 135.0, st.rate_hz

@@ -149,7 +149,9 @@ class SubjectState:
         last_received_ns: CLOCK_MONOTONIC ns of the newest frame or markers (0: never).
         frames: valid frames received.
         marker_frames: valid markers messages received.
-        rate_hz: frames plus markers per second over the last second or so.
+        rate_hz: frames plus markers per second over the last second or so, over the longer
+            of the span they were received in and the span their capture times cover (a
+            backlog drained at once reads the source's rate, not the drain's).
     """
 
     subject: str
@@ -163,6 +165,7 @@ class SubjectState:
     marker_frames: int = 0
     rate_hz: float = 0.0
     _window_start: int = 0
+    _window_capture: int = 0
     _window_count: int = 0
     _n_joints: int = 0
     _frame_source: int = -1
@@ -441,24 +444,24 @@ class _Subscriber:
         else:
             st._markers_source, st._markers_next = msg.source, msg.seq + 1
 
-    def _fresh(self, st: SubjectState, now: int) -> None:
+    def _fresh(self, st: SubjectState, now: int, capture_ns: int) -> None:
         if st.stale:
             st.stale = False
             self._event(StaleChange(st.subject, False, (now - st.last_received_ns) / 1e9))
             st._window_start = 0  # a new rate window: the silence is not part of the rate
         st.last_received_ns = now
         if st._window_start == 0:
-            st._window_start, st._window_count = now, 0
+            st._window_start, st._window_capture, st._window_count = now, capture_ns, 0
             return
         st._window_count += 1
         elapsed = now - st._window_start
         if elapsed >= 1_000_000_000:
-            st.rate_hz = st._window_count * 1e9 / elapsed
-            st._window_start = now
+            st.rate_hz = st._window_count * 1e9 / _span(elapsed, capture_ns - st._window_capture)
+            st._window_start, st._window_capture = now, capture_ns
             st._window_count = 0
         elif st.rate_hz == 0.0 and elapsed >= 200_000_000:
             # An early estimate, so a new subject does not read 0 Hz for its first second.
-            st.rate_hz = st._window_count * 1e9 / elapsed
+            st.rate_hz = st._window_count * 1e9 / _span(elapsed, capture_ns - st._window_capture)
 
     def _on_frame(self, st: SubjectState, frame: Frame, raw: bytes, now: int) -> None:
         sk = st.skeleton
@@ -473,7 +476,7 @@ class _Subscriber:
                 self._reject(exc)
                 return
         st.frames += 1
-        self._fresh(st, now)
+        self._fresh(st, now, frame.capture_ns)
         self._deliver_frame(st, frame, raw)
 
     def _on_markers(self, st: SubjectState, markers: Markers, raw: bytes, now: int) -> None:
@@ -487,7 +490,7 @@ class _Subscriber:
             self._reject(exc)
             return
         st.marker_frames += 1
-        self._fresh(st, now)
+        self._fresh(st, now, markers.capture_ns)
         self._deliver_markers(st, markers, raw)
 
     def _on_skeleton(self, st: SubjectState, msg: SkeletonMessage, raw: bytes) -> None:
@@ -537,13 +540,13 @@ class _Subscriber:
         q = self._pending.pop(key, None)
         if not q:
             return
-        # Each either validates now or, naming yet another id, is held again.
-        now = time.monotonic_ns()
+        # Each either validates now or, naming yet another id, is held again; each keeps its
+        # own receive time, so a released backlog does not read as a burst in the rate.
         for msg, raw in q:
             if isinstance(msg, Frame):
-                self._on_frame(st, msg, raw, now)
+                self._on_frame(st, msg, raw, _mono(msg))
             else:
-                self._on_markers(st, msg, raw, now)
+                self._on_markers(st, msg, raw, _mono(msg))
 
     def _check_stale(self, now: int) -> None:
         limit = self._stale_ns
@@ -599,6 +602,16 @@ class _Subscriber:
             self._auth.stop()
             self._auth = None
         self._ctx.term()
+
+
+def _span(received_ns: int, captured_ns: int) -> int:
+    """The span a rate window covers, in ns: the longer of the receive span and the capture span.
+
+    A consumer that drains a backlog (it was busy, or its first poll came late) receives many
+    messages at once; their capture times still say how fast the source sent them. A capture
+    clock that stood still or went back (a restarted source) leaves the receive span.
+    """
+    return captured_ns if captured_ns > received_ns else received_ns
 
 
 def _mono(msg: Frame | Markers) -> int:
