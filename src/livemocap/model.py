@@ -140,8 +140,8 @@ class Skeleton:
         h = hashlib.sha1()
         h.update("\0".join(self.names).encode("utf-8"))
         h.update(self.parents.astype("<i8").tobytes())
-        h.update(np.round(self.offsets, 9).astype("<f8").tobytes())
-        h.update(np.round(self.rest_rotations, 9).astype("<f8").tobytes())
+        h.update(_rounded(self.offsets).tobytes())
+        h.update(_rounded(self.rest_rotations).tobytes())
         h.update(self.units.encode("utf-8"))
         return h.hexdigest()[:16]
 
@@ -349,3 +349,14 @@ class SkinBinding:
     def influences(self) -> int:
         """Influences per vertex K."""
         return int(self.joints.shape[1])
+
+
+def _rounded(values: FloatArray) -> FloatArray:
+    """Values (any shape) rounded to 9 decimals as little-endian float64, for hashing.
+
+    Rounding multiplies by 1e9, which overflows to inf above ~1.8e299 (a damaged or hostile
+    skeleton); such values keep their exact bits, so two of them never share a hash.
+    """
+    with np.errstate(over="ignore", invalid="ignore"):
+        r = np.round(values, 9)
+    return np.where(np.isfinite(r), r, values).astype("<f8")

@@ -104,6 +104,22 @@ def test_skeleton_round_trip_is_exact_and_id_checked() -> None:
     assert e.value.reason == "skeleton-id"
 
 
+def test_skeleton_id_of_huge_offsets_is_distinct_and_quiet() -> None:
+    """Offsets too large to round to 9 decimals (a hostile skeleton) hash by their exact bits:
+    no overflow warning, and two such skeletons do not share an id."""
+    import dataclasses
+    import warnings
+
+    sk = make_skeleton(5)
+    a, b = sk.offsets.copy(), sk.offsets.copy()
+    a[2, 0], b[2, 0] = 1e300, 2e300
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        ids = {dataclasses.replace(sk, offsets=o).content_id() for o in (a, b, sk.offsets)}
+    assert len(ids) == 3
+    assert sk.content_id() == dataclasses.replace(sk, offsets=sk.offsets + 1e-12).content_id()
+
+
 def test_markers_and_markerset_round_trip() -> None:
     labels = tuple(f"LASI{i}" for i in range(12))
     ms = P.MarkerSet("carol", labels, P.label_set_id(labels, "mm"), units="mm", rate=100.0)
@@ -359,10 +375,39 @@ def test_subject_rate_is_estimated_within_its_first_second() -> None:
         st = SubjectState("s")
         t0 = 1_000_000_000_000
         for k in range(30):  # 100 Hz for 0.29 s
-            sub._fresh(st, t0 + k * 10_000_000)
+            sub._fresh(st, t0 + k * 10_000_000, 5 + k * 10_000_000)
         assert 95.0 < st.rate_hz < 105.0
         for k in range(30, 130):  # past one second: the full-window rate
-            sub._fresh(st, t0 + k * 10_000_000)
+            sub._fresh(st, t0 + k * 10_000_000, 5 + k * 10_000_000)
         assert 99.0 < st.rate_hz < 101.0
+    finally:
+        sub.close()
+
+
+def test_subject_rate_is_the_source_rate_when_a_backlog_arrives_at_once() -> None:
+    """Frames received in one burst (a consumer that was busy) still read at the rate their
+    capture times say; a capture clock that stands still leaves the receive rate."""
+    from livemocap.bus.subscriber import LatestSubscriber, SubjectState
+
+    sub = LatestSubscriber("ipc:///tmp/livemocap-rate-test-unused")
+    try:
+        rng = np.random.default_rng(7)
+        for trial in range(20):
+            st = SubjectState("s")
+            t0 = int(rng.integers(1, 10**15))
+            rate = float(rng.uniform(30.0, 240.0))
+            dt = int(1e9 / rate)
+            backlog = int(rng.integers(5, 60))
+            for k in range(backlog):  # all received within 1 us
+                sub._fresh(st, t0 + k, k * dt)
+            k0 = backlog
+            for j in range(int(rate * 0.4)):  # then live for 0.4 s
+                k = k0 + j
+                sub._fresh(st, t0 + backlog + (j + 1) * dt, k * dt)
+            assert abs(st.rate_hz / rate - 1.0) < 0.02, (trial, rate, backlog, st.rate_hz)
+        st = SubjectState("frozen")
+        for k in range(40):  # 100 Hz as received, one capture time for all
+            sub._fresh(st, 10**12 + k * 10_000_000, 123)
+        assert 95.0 < st.rate_hz < 105.0
     finally:
         sub.close()

@@ -1041,8 +1041,11 @@ def _decode_points(
     flat = np.ascontiguousarray(raw).reshape(-1, 4)
     words = vax_to_float64(flat) if is_float and enc.vax else flat
     positions = np.empty((flat.shape[0], 3), dtype=np.float64)
-    for k in range(3):
-        positions[:, k] = words[:, k]
+    # A damaged float file can hold signalling NaNs; widening one raises numpy's "invalid"
+    # flag, and the NaN it gives is what such a coordinate should read anyway.
+    with np.errstate(invalid="ignore"):
+        for k in range(3):
+            positions[:, k] = words[:, k]
     if not is_float:
         word = words[:, 3].astype(np.int32)
         invalid = word < 0
