@@ -37,7 +37,16 @@ def test_skeletons_frames_and_rejections(gl_ctx: Any) -> None:
         bad[4] = np.nan
         assert not r.push_frame("a", bad, seq=0, capture_ns=0)
         assert not r.push_frame("a", walk.rotations[0], [0.0, np.inf, 0.0], seq=0, capture_ns=0)
-        assert r.rejected_frames == 6
+        bad[4] = [np.inf, 0.0, 0.0, 0.0]
+        assert not r.push_frame("a", bad, seq=0, capture_ns=0)
+        tr = walk.translations[0].copy()
+        tr[2, 1] = np.nan
+        assert not r.push_frame("a", walk.rotations[0], translations=tr, seq=0, capture_ns=0)
+        assert not r.push_frame("a", walk.rotations[0], [np.nan, 0.0, 0.0], seq=0, capture_ns=0)
+        assert r.rejected_frames == 9
+        # float32 rounding (and a little more) is not a reason to refuse a pose
+        near = (walk.rotations[0] * (1.0 + 1e-4)).astype(np.float32)
+        assert r.push_frame("a", near, seq=0, capture_ns=time.time_ns())
         assert r.push_frame("a", walk.rotations[3], translations=walk.translations[3], seq=1,
                             capture_ns=time.time_ns())  # fmt: skip
         r.wait_bodies()

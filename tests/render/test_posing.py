@@ -75,6 +75,50 @@ def test_forest_matches_forward_kinematics(cmu: Clip, rng: np.random.Generator) 
             np.testing.assert_allclose(dq_translation(got), wp[0], atol=1e-10)
 
 
+def test_forest_of_random_trees_matches_a_joint_by_joint_loop(rng: np.random.Generator) -> None:
+    """Seeded random forests (single nodes, bushes, deep chains, several roots per tree), with
+    root frames: one step per depth equals composing each joint with its parent in turn."""
+    for trial in range(40):
+        tables = []
+        for _ in range(int(rng.integers(1, 6))):
+            size = int(rng.integers(1, 70))
+            chainy = rng.random() < 0.5  # deep trees as well as bushy ones
+            p = [-1] + [
+                (j - 1 if chainy and rng.random() < 0.9 else int(rng.integers(-1, j)))
+                for j in range(1, size)
+            ]
+            tables.append(np.array(p))
+        forest = Forest(tables)
+        n = forest.n_joints
+        rot = quat.normalize(rng.normal(size=(n, 4)))
+        trans = rng.normal(size=(n, 3))
+        m = forest.n_roots
+        frames = dual_quaternion(quat.normalize(rng.normal(size=(m, 4))), rng.normal(size=(m, 3)))
+        got = forest.world(rot, trans, frames)
+        bases = forest.bases
+        parents = np.concatenate(
+            [np.where(t < 0, -1, t + b) for t, b in zip(tables, bases, strict=True)]
+        )
+        wr, wp = np.zeros((n, 4)), np.zeros((n, 3))
+        root_row = {int(g): k for k, g in enumerate(forest.order[: forest.n_roots])}
+        for j in range(n):
+            p = int(parents[j])
+            if p < 0:
+                f = frames[root_row[j]]
+                fr, ft = f[:4], dq_translation(f[None])[0]
+                wr[j] = quat.multiply(fr, rot[j])
+                wp[j] = ft + quat.rotate(fr, trans[j])
+            else:
+                wr[j] = quat.multiply(wr[p], rot[j])
+                wp[j] = wp[p] + quat.rotate(wr[p], trans[j])
+        assert_quaternion_equal(got[:, :4], wr, atol=1e-10)
+        np.testing.assert_allclose(dq_translation(got), wp, atol=1e-9, err_msg=f"trial {trial}")
+        assert len(forest.levels) == int(forest.depth.max())
+        before = got.copy()
+        forest.world(quat.normalize(rng.normal(size=(n, 4))), trans, frames)
+        np.testing.assert_array_equal(got, before)  # a result is not the next call's buffer
+
+
 @pytest.mark.data
 @pytest.mark.parametrize("up", ["y", "z"])
 def test_palette_render_world_and_skinning_transforms(cmu: Clip, up: str) -> None:

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import queue
 import threading
 import time
@@ -64,6 +65,9 @@ F32 = NDArray[np.float32]
 
 MODES = ("latest", "smooth")
 _HUD_INTERVAL_NS = 250_000_000
+#: A pushed pose is refused when the squared norm errors of its rotations sum past this: one
+#: quaternion 0.5 % off unit length, or many slightly off (float32 poses are ~1e-7 off).
+_NORM_TOLERANCE_SQ = 1e-4
 
 
 @dataclass
@@ -144,6 +148,7 @@ class _Subject:
         self.name = name
         self.slot = slot
         self.skeleton: Skeleton | None = None
+        self.n_joints = 0
         self.skeleton_id = ""
         self.up_axis = "y"
         self.scale = 1.0
@@ -292,6 +297,7 @@ class Renderer:
         if s.skeleton is not None and s.skeleton_id == sid and s.up_axis == up_axis:
             return False
         s.skeleton = skeleton
+        s.n_joints = skeleton.n_joints
         s.skeleton_id = sid
         s.up_axis = up_axis
         s.scale = metres_per_unit(skeleton)
@@ -347,41 +353,45 @@ class Renderer:
             included) or a translation not finite.
         """
         s = self.subjects.get(subject)
-        rot = np.asarray(rotations)
+        sk = None if s is None else s.skeleton
+        rot = rotations if type(rotations) is np.ndarray else np.asarray(rotations)
         if (
             s is None
-            or s.skeleton is None
+            or sk is None
             or (skeleton_id is not None and skeleton_id != s.skeleton_id)
-            or rot.shape != (s.skeleton.n_joints, 4)
-            or (translations is not None and np.shape(translations) != (s.skeleton.n_joints, 3))
+            or rot.shape != (s.n_joints, 4)
+            or (translations is not None and np.shape(translations) != (s.n_joints, 3))
             or (root is not None and np.shape(root) != (3,))
         ):
             self.rejected_frames += 1
             return False
         # The bus checks shapes, not values: a NaN or a quaternion far from unit length would
-        # draw nothing or a stretched body, so such a pose is refused (and said once).
-        norms = np.einsum("ij,ij->i", rot, rot)
-        if not (
-            np.abs(norms - 1.0).max() < 2e-3
-            and (root is None or np.isfinite(root).all())
-            and (translations is None or np.isfinite(translations).all())
-        ):
+        # draw nothing or a stretched body, so such a pose is refused (and said once). One sum
+        # of squares bounds every norm's error and catches NaN and inf in the same test; the
+        # renderer pushes every subject every frame, so this is kept to three numpy calls.
+        err = np.einsum("ij,ij->i", rot, rot) - 1.0
+        ok = float(err.dot(err)) < _NORM_TOLERANCE_SQ
+        if ok and root is not None:
+            r = root if type(root) is np.ndarray else np.asarray(root, dtype=np.float64)
+            ok = math.isfinite(float(r.dot(r)))
+        if ok and translations is not None:
+            ok = bool(np.isfinite(translations).all())
+        if not ok:
             self.rejected_frames += 1
-            if not s.warned:
+            if s is not None and not s.warned:
                 s.warned = True
                 log.warning("%r: refused a frame with non-unit or non-finite values", subject)
             return False
         now = self.clock()
-        rx = received_ns if received_ns is not None else _now(clock)
         sample = PoseSample(
-            seq=int(seq),
-            capture_ns=int(capture_ns),
-            received_ns=int(rx),
-            clock=clock,
-            rotations=rot,
-            root=None if root is None else np.asarray(root),
-            translations=None if translations is None else np.asarray(translations),
-            source=int(source),
+            seq,
+            capture_ns,
+            received_ns if received_ns is not None else _now(clock),
+            clock,
+            rot,
+            None if root is None else np.asarray(root),
+            None if translations is None else np.asarray(translations),
+            source,
         )
         s.track.push(sample, now)
         s.last_rx = now
