@@ -67,6 +67,9 @@ JOINT_MM = 25.0  # a marker further than this from any sphere is not a joint's c
 MIN_VISIBLE = 0.5  # markers seen in less of the calibration range are left out
 MIN_COVISIBLE = 10  # frames two markers must share for their distance deviation to count
 MAX_FRAMES = 300  # frames analysed at most (evenly spread over the calibration range)
+DEFAULT_MARKER_DIAMETER_MM = 14.0  # when the file states none (a common size for gait)
+HINGE_HALF_WIDTH_MM = 0.0  # half a hinge's width beyond the marker radius: unknown, see docs
+HINGE_PASSES = 4  # refit passes (a hinge's plane uses its child's far end)
 
 
 @dataclass
@@ -283,7 +286,8 @@ def fit_template_free(
     visible_all = np.all(np.isfinite(pos), axis=-1)
     ref = int(np.argmax(visible_all.sum(axis=1)))
     segments, left = _grow(pos, root, ref, dev, rigid, noise, joint_max)
-    _refit_joints(segments, pos, ref, dev, 2.0 * rigid, noise)
+    radius = marker_radius(parameters, mm)
+    _refit_joints(segments, pos, ref, dev, 2.0 * rigid, noise, radius + HINGE_HALF_WIDTH_MM * mm)
     for m in left:
         warnings.append(f"marker {labels[m]!r} left out: it fits no joint of the segments found")
 
@@ -400,8 +404,86 @@ def axis_markers(
     ]
 
 
+def marker_radius(parameters: Mapping[str, Any] | None, mm: float) -> float:
+    """Marker radius in the markers' units: half of a ``MARKER_DIAMETER`` parameter of any
+    group (Vicon writes ``SEG:MARKER_DIAMETER``), else of ``DEFAULT_MARKER_DIAMETER_MM``.
+
+    Args:
+        parameters: the C3D file's parameters, or None.
+        mm: markers' units per millimetre (the parameter is taken in the markers' units).
+    """
+    for group in (parameters or {}).values():
+        if not isinstance(group, Mapping):
+            continue
+        entry = group.get("MARKER_DIAMETER")
+        value = entry.get("value") if isinstance(entry, Mapping) else entry
+        if isinstance(value, list) and value:
+            value = value[0]
+        if isinstance(value, (int, float)) and 0 < float(value) < 200.0 * mm:
+            return 0.5 * float(value)
+    return 0.5 * DEFAULT_MARKER_DIAMETER_MM * mm
+
+
+def _distal_point(segments: list[_Segment], pos: FloatArray, seg: int) -> FloatArray:
+    """(F, 3) world point at the far end of segment ``seg``: the mean of its children's joints,
+    or (a leaf) the centroid of its markers."""
+    kids = [c for c in range(seg + 1, len(segments)) if segments[c].parent == seg]
+    if kids:
+        out: FloatArray = np.mean(np.stack([segments[c].joint for c in kids]), axis=0)
+        return out
+    with np.errstate(invalid="ignore"):
+        cloud: FloatArray = np.mean(pos[:, segments[seg].markers], axis=1)
+    return cloud
+
+
+def hinge_centre(
+    axis_marker: FloatArray,
+    proximal: FloatArray,
+    centre: FloatArray,
+    distal: FloatArray,
+    medial: FloatArray,
+    rot: FloatArray,
+    origin: FloatArray,
+    offset: float,
+) -> FloatArray:
+    """A hinge's centre in its parent's frame, from the marker on its axis.
+
+    A limb flexes in one plane: the plane through the parent's joint (``proximal``), the hinge
+    (``centre``, the current estimate) and the far end of the child (``distal``). The hinge's
+    axis is that plane's normal (mean over frames in the parent frame; frames where the limb is
+    straight weigh nothing), and its centre lies ``offset`` from the axis marker along it,
+    towards ``medial`` (the body's middle: a lateral marker sits outside the joint).
+
+    Args:
+        axis_marker, proximal, centre, distal, medial: (F, 3) world points.
+        rot: (F, 3, 3) parent rotations; origin: (F, 3) parent frame origins.
+        offset: distance from the marker to the centre (marker radius plus half the joint's
+            width), same units.
+
+    Returns:
+        (3,) the centre in the parent's frame.
+    """
+    normal = np.cross(centre - proximal, distal - centre)
+    side = np.einsum("fi,fi->f", normal, medial - axis_marker)
+    normal = normal * np.sign(side)[:, None]
+    local_n = _finite_mean(np.einsum("fji,fj->fi", rot, normal))
+    local_a = _finite_mean(np.einsum("fji,fj->fi", rot, axis_marker - origin))
+    length = float(np.linalg.norm(local_n))
+    if not np.isfinite(length) or length == 0.0:
+        return local_a
+    out: FloatArray = local_a + offset * local_n / length
+    return out
+
+
 def _refit_joints(
-    segments: list[_Segment], pos: FloatArray, ref: int, dev: FloatArray, tol: float, noise: float
+    segments: list[_Segment],
+    pos: FloatArray,
+    ref: int,
+    dev: FloatArray,
+    tol: float,
+    noise: float,
+    offset: float,
+    passes: int = HINGE_PASSES,
 ) -> None:
     """Refit every joint, parents first, once the tree is known.
 
@@ -410,41 +492,84 @@ def _refit_joints(
       the joint (the longest arc for the same rotation) and sits over bone at a joint line,
       where skin slides least, while mid-segment markers (a thigh wand) move several
       millimetres on soft tissue and pull the centre along the segment's long axis.
-    * A joint whose parent carries its axis marker takes, along the directions the motion does
-      not determine (a hinge's axis), the point nearest that marker instead of the parent's
-      own joint: the marker is on the axis, the parent's joint may be far off it.
+    * A joint whose parent carries its axis marker is a hinge (a marker rigid with both
+      segments can only sit on a hinge's axis): its centre is placed by :func:`hinge_centre`
+      from that marker, ``offset`` towards the body's middle (the root's marker centroid)
+      along the normal of the limb's flexion plane.
 
     Each refitted joint reframes its segment, so its children are refitted in the new frame.
+    A hinge's flexion plane uses its child's far end, so the whole pass runs ``passes`` times.
     """
     n_frames = pos.shape[0]
-    for i in range(1, len(segments)):
-        s = segments[i]
-        p = segments[s.parent]
-        distal = [
-            m
-            for c in range(i + 1, len(segments))
-            if segments[c].parent == i
-            for m in axis_markers(segments, i, c, dev, tol)
-        ]
-        fit_with = sorted(set(distal)) or s.markers
-        on_axis = axis_markers(segments, s.parent, i, dev, tol)
-        if on_axis:
-            prior = np.nanmean(_local_tracks(p.rot, p.origin, pos[:, on_axis]), axis=(0, 1))
-        else:
-            prior = _joint_prior(segments, s.parent)
-        tracks = _local_tracks(p.rot, p.origin, pos[:, fit_with])
-        c_local, residual, _ = sphere_centre(
-            [tracks[:, k] for k in range(len(fit_with))], prior, min_spread=noise
-        )
-        s.joint = p.origin + np.einsum("fij,j->fi", p.rot, c_local)
-        s.joint_local = c_local
-        s.residual = residual
-        if s.framed:
-            pts = np.concatenate([pos[:, s.markers], s.joint[:, None, :]], axis=1)
-            s.rot, s.origin = _track_rigid(pts, ref)
-        else:
-            s.rot = np.full((n_frames, 3, 3), np.nan)
-            s.origin = s.joint
+    middle = np.nanmean(pos[:, segments[0].markers], axis=1)
+    for _ in range(passes):
+        for i in range(1, len(segments)):
+            s = segments[i]
+            p = segments[s.parent]
+            distal = [
+                m
+                for c in range(i + 1, len(segments))
+                if segments[c].parent == i
+                for m in axis_markers(segments, i, c, dev, tol)
+            ]
+            fit_with = sorted(set(distal)) or s.markers
+            on_axis = axis_markers(segments, s.parent, i, dev, tol)
+            if on_axis:
+                prior = np.nanmean(_local_tracks(p.rot, p.origin, pos[:, on_axis]), axis=(0, 1))
+            else:
+                prior = _joint_prior(segments, s.parent)
+            tracks = _local_tracks(p.rot, p.origin, pos[:, fit_with])
+            c_local, residual, _ = sphere_centre(
+                [tracks[:, k] for k in range(len(fit_with))], prior, min_spread=noise
+            )
+            if on_axis and offset > 0.0:
+                # The marker most rigid with the child: a one-marker child moving through a
+                # small arc can leave a second, off-axis marker within the tolerance.
+                best = min(on_axis, key=lambda m: max(dev[m, c] for c in s.markers))
+                placed = hinge_centre(
+                    pos[:, best],
+                    p.joint,
+                    s.joint,
+                    _distal_point(segments, pos, i),
+                    middle,
+                    p.rot,
+                    p.origin,
+                    offset,
+                )
+                if np.all(np.isfinite(placed)):
+                    c_local = placed
+            joint = p.origin + np.einsum("fij,j->fi", p.rot, c_local)
+            if s.framed:
+                pts = np.concatenate([pos[:, s.markers], joint[:, None, :]], axis=1)
+                if not np.all(np.isfinite(pts[ref])):
+                    continue  # the parent lost its frame in the reference pose: keep the fit
+                rot, origin = _track_rigid(pts, ref)
+                if not np.all(np.isfinite(rot[ref])):
+                    continue  # the joint fell on the line of two markers: keep the fit
+                s.rot, s.origin = rot, origin
+            else:
+                s.rot = np.full((n_frames, 3, 3), np.nan)
+                s.origin = joint
+            s.joint = joint
+            s.joint_local = c_local
+            s.residual = _sphere_residual(tracks, c_local) if on_axis else residual
+
+
+def _finite_mean(rows: FloatArray) -> FloatArray:
+    """Mean of the finite rows of (F, 3) (NaN (3,) when there are none)."""
+    ok = np.all(np.isfinite(rows), axis=1)
+    out: FloatArray = rows[ok].mean(axis=0) if ok.any() else np.full(3, np.nan)
+    return out
+
+
+def _sphere_residual(tracks: FloatArray, centre: FloatArray) -> float:
+    """RMS over frames and markers of the change in distance from ``centre`` (3,) to marker
+    tracks (F, K, 3) (NaN ignored): how far the markers are from keeping their distance."""
+    d = np.linalg.norm(tracks - centre, axis=-1)
+    seen = np.isfinite(d)
+    mean = np.where(seen, d, 0.0).sum(axis=0) / np.maximum(seen.sum(axis=0), 1)
+    res = np.where(seen, d - mean, 0.0)
+    return float(np.sqrt((res**2).sum() / max(int(seen.sum()), 1)))
 
 
 def _claim(
