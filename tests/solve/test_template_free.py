@@ -63,8 +63,9 @@ def test_segments_are_plug_in_gaits_grouping(processed: C3DFile) -> None:
     parent = {n: fit.names[p] for n, p in zip(fit.names, fit.parents, strict=True) if p >= 0}
     assert parent == PIG_TREE
     assert fit.names[0] == "Pelvis"
-    # Each joint centre explains its child's markers: they keep their distance to it.
-    assert max(r for r in fit.joint_residual[1:]) < 5.0  # mm RMS
+    # Each joint centre explains its child's markers: they keep their distance to it (a knee,
+    # placed from its axis marker rather than fitted, within 10 mm: it rolls as it flexes).
+    assert max(r for r in fit.joint_residual[1:]) < 10.0  # mm RMS
     # The solved skeleton tracks the clip, and a hidden thigh is carried like any segment.
     sol = solver.solve(processed.markers)
     assert sol.clip.rotations.shape == (processed.markers.n_frames, solver.skeleton.n_joints, 4)
@@ -159,9 +160,10 @@ def test_sphere_fit_finds_a_hinge_centre_nearest_the_parent_joint(parent: str, c
 
 @pytest.mark.data
 def test_joint_centres_against_plug_in_gaits(processed: C3DFile) -> None:
-    # Measured 2026-12-14 (docs/solve.md): hips 18-52 mm, knees 31-76, ankles 44-82 from Plug-in
-    # Gait's centres (the issue asks for 30; walking hardly determines a hinge's position along
-    # its axis). These bounds guard the refit from the distal axis marker against regressions.
+    # Measured 2026-12-14 (docs/solve.md): hips 18-52 mm, knees 47-52, ankles 33-39 from Plug-in
+    # Gait's centres (the issue asks for 30; round 1 had knees 31-76, ankles 44-82). A hinge is
+    # placed a marker radius inside its axis marker: what is left is half the joint's width,
+    # which no lateral marker tells. These bounds guard the placement against regressions.
     from livemocap.kinematics import world_positions
 
     exclude = () if processed.path and processed.path.endswith(GAIT_PIG) else CGM24_EXTRAS
@@ -172,8 +174,8 @@ def test_joint_centres_against_plug_in_gaits(processed: C3DFile) -> None:
     labels = [base(lab) for lab in processed.markers.labels]
     for node, ref, limit in [
         ("LFemur", "LFEP", 60.0), ("RFemur", "RFEP", 60.0),
-        ("LTibia", "LFEO", 85.0), ("RTibia", "RFEO", 85.0),
-        ("LFoot", "LTIO", 90.0), ("RFoot", "RTIO", 90.0),
+        ("LTibia", "LFEO", 58.0), ("RTibia", "RFEO", 58.0),
+        ("LFoot", "LTIO", 45.0), ("RFoot", "RTIO", 45.0),
     ]:  # fmt: skip
         d = np.linalg.norm(
             world[:, solver.skeleton.index(node)]
@@ -181,3 +183,69 @@ def test_joint_centres_against_plug_in_gaits(processed: C3DFile) -> None:
             axis=1,
         )
         assert np.nanmean(d) < limit, f"{node}: {np.nanmean(d):.1f} mm from {ref}"
+
+
+def _rotations(axes: np.ndarray, angles: np.ndarray) -> np.ndarray:
+    """(F, 3, 3) rotations by angles (F,) radians about unit axes (F, 3) or (3,)."""
+    return quat.to_matrix(quat.from_axis_angle(np.broadcast_to(axes, (len(angles), 3)), angles))
+
+
+def test_known_ball_and_hinge_centres_are_recovered() -> None:
+    # A pelvis (3 markers) swaying, a thigh on a ball hip (random 3-axis swings), a shank on a
+    # hinge knee (flexion 0-70 degrees about the thigh's x axis). The knee marker sits on the
+    # hinge axis, one marker radius lateral of the centre (MARKER_DIAMETER says 14 mm); 0.5 mm
+    # noise. Every centre is known in its parent's frame.
+    from livemocap.model import MarkerClip
+    from livemocap.solve.templatefree import fit_template_free
+
+    rng = np.random.default_rng(7)
+    n = 400
+    t = np.linspace(0.0, 4.0 * np.pi, n)
+    pelvis_rot = _rotations(np.array([0.0, 0.0, 1.0]), 0.2 * np.sin(0.5 * t))
+    pelvis_pos = np.stack([300.0 * np.sin(0.25 * t), 50.0 * t, 900.0 + 20.0 * np.sin(t)], axis=1)
+    pelvis_markers = np.array([[-120.0, 60.0, 0.0], [120.0, 60.0, 0.0], [0.0, -90.0, 30.0]])
+    hip = np.array([90.0, 0.0, -80.0])  # in the pelvis frame (x lateral, z up)
+    knee = np.array([0.0, 0.0, -420.0])  # in the thigh frame, from the hip
+    swing = rng.normal(size=(3, 3))
+    hip_rot = np.einsum(
+        "fij,fjk,fkl->fil",
+        _rotations(np.array([1.0, 0.0, 0.0]), 0.5 * np.sin(t + swing[0, 0])),
+        _rotations(np.array([0.0, 1.0, 0.0]), 0.35 * np.sin(1.3 * t + swing[1, 0])),
+        _rotations(np.array([0.0, 0.0, 1.0]), 0.3 * np.sin(0.7 * t + swing[2, 0])),
+    )
+    flexion = 0.6 * (1.0 - np.cos(1.7 * t))  # 0 to 1.2 rad
+    knee_rot = _rotations(np.array([1.0, 0.0, 0.0]), flexion)
+    radius = 7.0
+    thigh_markers = np.array([[70.0, 40.0, -200.0], [radius, 0.0, -420.0]])  # wand, knee marker
+    shank_markers = np.array([[60.0, 30.0, -180.0], [0.0, 10.0, -400.0]])  # from the knee
+    r_thigh = np.einsum("fij,fjk->fik", pelvis_rot, hip_rot)
+    r_shank = np.einsum("fij,fjk->fik", r_thigh, knee_rot)
+    hip_w = pelvis_pos + pelvis_rot @ hip
+    knee_w = hip_w + r_thigh @ knee
+    world = np.concatenate(
+        [
+            pelvis_pos[:, None] + np.einsum("fij,kj->fki", pelvis_rot, pelvis_markers),
+            hip_w[:, None] + np.einsum("fij,kj->fki", r_thigh, thigh_markers),
+            knee_w[:, None] + np.einsum("fij,kj->fki", r_shank, shank_markers),
+        ],
+        axis=1,
+    )
+    world += rng.normal(scale=0.5, size=world.shape)
+    labels = ("P1", "P2", "P3", "T1", "T2", "S1", "S2")
+    clip = MarkerClip(
+        labels=labels,
+        positions=world,
+        residuals=np.zeros(world.shape[:2]),
+        camera_masks=np.zeros(world.shape[:2], dtype=np.uint8),
+        rate=100.0,
+    )
+    params = {"SEG": {"MARKER_DIAMETER": {"value": [2.0 * radius]}}}
+    fit = fit_template_free(clip, parameters=params)
+    assert [sorted(m) for m in fit.markers] == [["P1", "P2", "P3"], ["T1", "T2"], ["S1", "S2"]]
+    assert fit.parents == [-1, 0, 1]
+    hip_err = np.linalg.norm(fit.joints[:, 1] - hip_w[fit.rows], axis=1)
+    knee_err = np.linalg.norm(fit.joints[:, 2] - knee_w[fit.rows], axis=1)
+    assert hip_err.mean() < 3.0, hip_err.mean()  # mm: a ball joint swung about three axes
+    assert knee_err.mean() < 3.0, knee_err.mean()  # mm: a hinge placed from its axis marker
+    # Without the radius the knee would sit on its marker, 7 mm out.
+    assert np.linalg.norm(fit.joints[:, 2] - world[fit.rows, 4], axis=1).mean() > 5.0
