@@ -16,7 +16,10 @@ capture data":
    knee marker to the thigh, the ankle marker to the shank), as anatomical marker sets do.
 4. **Joint centres** by least-squares sphere fitting of the child's markers in the parent's
    frame (one shared centre). Directions the motion does not reveal (the axis of a hinge) take
-   the point nearest the parent's own joint: a limb's long axis meets its hinge at right angles.
+   the point nearest the parent's own joint. Once the tree is known the joints are refitted
+   (see :func:`_refit_joints`); a hinge, a joint whose parent carries a marker rigid with the
+   child (on its axis), is placed a marker radius inside that marker along the normal of the
+   limb's flexion plane (see :func:`hinge_centre`).
 5. **Frames.** A segment with at least two markers is framed by its markers and its joint
    centre; a segment with one marker is a leaf aimed at it.
 6. **Names.** A segment most of whose markers belong to one segment of a known marker set gets
