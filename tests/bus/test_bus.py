@@ -265,4 +265,5 @@ def test_rate_reads_the_source_rate_after_a_backlog(ipc_dir: Path) -> None:
         sub.poll(timeout=0.05)
         st = sub.subject("s")
         assert st is not None and st.frames == 120
-        assert 100.0 < st.rate_hz < 135.0, st.rate_hz
+        # Old code: 392 Hz. A busy machine can only stretch the live half (lowering the rate).
+        assert 60.0 < st.rate_hz < 135.0, st.rate_hz

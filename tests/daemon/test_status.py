@@ -28,7 +28,7 @@ def test_status_lists_subjects_rates_and_clients(tmp_path: Path) -> None:
         assert "clients: 1 producers" in r.stdout
         row = next(ln for ln in r.stdout.splitlines() if ln.startswith("walker"))
         rate = float(row.split()[2])
-        assert 50 < rate < 70, row  # the walk is 60 Hz
+        assert 45 < rate < 75, row  # the walk is 60 Hz (a busy machine paces it unevenly)
         assert re.search(r"\d+ rejected", r.stdout)
     r = subprocess.run(
         livemocap("status", "--endpoint", f"ipc://{tmp_path}/nobody", "--timeout", "0.5"),

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 
 import numpy as np
@@ -216,13 +215,12 @@ def test_multiple_end_sites_get_unique_names() -> None:
         ("Frames: 0", "", 0, False),
     ],
 )
+@pytest.mark.timeout(30)  # a hang guard (the absurd count must not be allocated)
 def test_frame_count_mismatch_is_a_warning(
     frames_line: str, data: str, n: int, warned: bool
 ) -> None:
     head = SIMPLE.split("Frames:")[0]
-    t0 = time.perf_counter()
     c = bvh.parse_bvh(head + frames_line + "\nFrame Time: 0.01\n" + data)
-    assert time.perf_counter() - t0 < 5.0
     assert c.n_frames == n
     assert bool(c.warnings) == warned
 

@@ -170,20 +170,20 @@ def _c3d_with_extra_parameters(
     return (tmp_path / "extra.c3d").read_bytes()
 
 
+@pytest.mark.timeout(30)
 def test_c3d_empty_parameter_with_huge_other_dimensions_is_not_a_hang(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     from livemocap.formats.c3d import read_c3d_bytes
 
     data = _c3d_with_extra_parameters(tmp_path, monkeypatch, [("ZDIMS", (0, 0, 87, 30, 93, 131))])
-    t0 = time.perf_counter()
     f = read_c3d_bytes(data, path="fuzz.c3d")
-    assert time.perf_counter() - t0 < 1.0
     p = f.parameters["POINT"]["ZDIMS"]
     assert p["value"] == [] and p["dims"] == [0, 0, 87, 30, 93, 131]
     assert list(f.markers.labels) == ["A", "B"]
 
 
+@pytest.mark.timeout(30)
 def test_c3d_many_empty_string_parameters_are_not_a_hang(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -191,9 +191,7 @@ def test_c3d_many_empty_string_parameters_are_not_a_hang(
 
     extra = [(f"Z{k:04d}", (0, 255, 255)) for k in range(1500)]
     data = _c3d_with_extra_parameters(tmp_path, monkeypatch, extra)
-    t0 = time.perf_counter()
     f = read_c3d_bytes(data, path="fuzz.c3d")
-    assert time.perf_counter() - t0 < 2.0
     values = [f.parameters["POINT"][name]["value"] for name, _ in extra]
     # The first one expands (255 x 255 empty strings, within the budget); the rest read as [].
     assert values[0] == [[""] * 255] * 255

@@ -79,7 +79,8 @@ def test_remote_without_a_replay_never_blocks(tmp_path: Path) -> None:
     remote = ReplayRemote(f"ipc://{tmp_path}/nobody", timeout=0.2)
     t0 = time.monotonic()
     assert remote.key("space") and not remote.key("x")
-    assert time.monotonic() - t0 < 0.05  # queued, not sent, on the caller's thread
+    # Queued, not sent, on the caller's thread: a send would wait out the 0.2 s timeout.
+    assert time.monotonic() - t0 < 0.2
     deadline = time.monotonic() + 5
     while remote.failed == 0 and time.monotonic() < deadline:
         time.sleep(0.01)
