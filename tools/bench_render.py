@@ -13,7 +13,10 @@
   ``smooth`` for comparison); capture-to-display p50/p99 from the HUD counters; target p99 under
   one display interval plus 2 ms.
 
-Run: ``python tools/bench_render.py [--only fk,live,skin,latency] [--seconds S]``.
+* ``drain``: the bus drain alone, a shared-socket and a conflated :class:`LatestSubscriber` on
+  the same 8-subject replay at 120 and 480 Hz, polled in turn at 60 Hz.
+
+Run: ``python tools/bench_render.py [--only fk,live,drain,skin,latency] [--seconds S]``.
 """
 
 from __future__ import annotations
@@ -90,11 +93,12 @@ def bench_fk() -> None:
     print(f"  ratio                     {t_base / t_forest:8.2f}x faster")
 
 
-def start_replay(endpoint: str, subjects: int) -> subprocess.Popen[bytes]:
+def start_replay(endpoint: str, subjects: int, speed: float = 1.0) -> subprocess.Popen[bytes]:
     args = [sys.executable, "-m", "livemocap", "replay", *[str(BVH)] * subjects]
     for i in range(subjects):
         args += ["--subject", f"s{i}"]
     args += ["--bind", "--endpoint", endpoint, "--control", "none", "--loop", "--end", "3.0"]
+    args += ["--speed", str(speed)]
     env = dict(os.environ, PYTHONPATH=str(ROOT / "src"))
     log = open(Path(tempfile.gettempdir()) / "bench_render_replay.log", "w")  # noqa: SIM115
     return subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, env=env)
@@ -214,6 +218,54 @@ def bench_live(seconds: float, size: tuple[int, int], bodies: bool) -> None:
           f"{'met' if ok2 else 'NOT met'}")  # fmt: skip
 
 
+def bench_drain(seconds: float) -> None:
+    """A shared-socket and a conflated LatestSubscriber on the same 8-subject replay, polled in
+    turn at 60 Hz: the time of one drain (the renderer's first step) at two source rates."""
+    from livemocap.bus.subscriber import LatestSubscriber
+
+    print("drain: 8 subjects of 01_01.bvh replayed over ipc, polled at 60 Hz, "
+          "one socket vs a conflated socket per stream, in turn")  # fmt: skip
+    print(f"  {'source rate':>12s} {'shared p50 us':>14s} {'msgs':>5s} "
+          f"{'conflated p50 us':>17s} {'msgs':>5s} {'ratio':>6s}")  # fmt: skip
+    for speed in (1.0, 4.0):
+        d = Path(tempfile.mkdtemp(prefix="lmbench"))
+        ep = f"ipc://{d}/pub"
+        replay = start_replay(ep, 8, speed)
+        subs = {
+            "shared": LatestSubscriber(ep, stale_after=5.0),
+            "conflated": LatestSubscriber(ep, stale_after=5.0, conflate=True),
+        }
+        try:
+            deadline = time.monotonic() + 30
+            while time.monotonic() < deadline and not all(
+                len(s.subjects()) == 8 and all(st.frame is not None for st in s.subjects())
+                for s in subs.values()
+            ):
+                for s in subs.values():
+                    s.poll(0.01)
+            times: dict[str, list[float]] = {k: [] for k in subs}
+            msgs: dict[str, list[int]] = {k: [] for k in subs}
+            items = list(subs.items())
+            end = time.monotonic() + seconds
+            k = 0
+            while time.monotonic() < end:
+                time.sleep(1 / 60)
+                k += 1
+                for name, sub in items if k % 2 else items[::-1]:  # neither always goes first
+                    t0 = time.perf_counter_ns()
+                    up = sub.poll(0.0)
+                    times[name].append((time.perf_counter_ns() - t0) / 1e3)
+                    msgs[name].append(up.received)
+        finally:
+            for s in subs.values():
+                s.close()
+            replay.terminate()
+            replay.wait(10)
+        a, b = pct(times["shared"], 50), pct(times["conflated"], 50)
+        print(f"  {120 * speed:9.0f} Hz {a:14.1f} {np.median(msgs['shared']):5.0f} "
+              f"{b:17.1f} {np.median(msgs['conflated']):5.0f} {a / b:5.2f}x")  # fmt: skip
+
+
 def bench_skin(frames: int) -> None:
     clip = read_bvh(BVH)
     w, h = 1280, 720
@@ -302,7 +354,7 @@ def bench_latency(seconds: float, size: tuple[int, int]) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--only", default="fk,live,skin,latency")
+    ap.add_argument("--only", default="fk,live,drain,skin,latency")
     ap.add_argument("--seconds", type=float, default=6.0, help="seconds per live measurement")
     ap.add_argument("--live-size", default="640x360")
     ap.add_argument("--latency-size", default="320x240")
@@ -322,6 +374,8 @@ def main() -> None:
     if "live" in only:
         bench_live(args.seconds, size(args.live_size), bodies=True)
         bench_live(args.seconds, (320, 240), bodies=False)
+    if "drain" in only:
+        bench_drain(args.seconds)
     if "skin" in only:
         bench_skin(args.frames)
     if "latency" in only:

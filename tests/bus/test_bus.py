@@ -7,6 +7,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 import zmq
 
 from livemocap.bus import (
@@ -267,3 +268,128 @@ def test_rate_reads_the_source_rate_after_a_backlog(ipc_dir: Path) -> None:
         assert st is not None and st.frames == 120
         # Old code: 392 Hz. A busy machine can only stretch the live half (lowering the rate).
         assert 60.0 < st.rate_hz < 135.0, st.rate_hz
+
+
+def test_conflated_subscriber_decodes_one_message_per_stream_per_poll(
+    eps: tuple[str, str],
+) -> None:
+    """With ``conflate``, libzmq keeps only the newest frame and markers of each subject on
+    sockets of their own: a consumer 20x slower than a 500 Hz producer of two subjects reads
+    about one message per stream per poll, fresh, in order, with no false gaps and the source
+    rate intact; skeletons and marker sets still come on the main socket."""
+    front, back = eps
+    broker = Broker(front, back)
+    pub = Peer(["publish", "--endpoint", front, "--subjects", "alice,bob", "--rate", "500",
+                "--markers", "6"])  # fmt: skip
+    with running(broker, pub), LatestSubscriber(back, conflate=True) as sub:
+        pub.expect("ready")
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and len(sub._stream_items) < 4:
+            sub.poll(timeout=0.05)  # the skeletons and marker sets open the four streams
+        assert len(sub._stream_items) == 4
+        time.sleep(0.2)
+        sub.poll()
+        polls, received, ages_ms = 0, 0, []
+        seqs: dict[str, list[int]] = {"alice": [], "bob": []}
+        rss: list[int] = []
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 2.0:
+            up = sub.poll()
+            rss.append(rss_bytes())
+            polls += 1
+            received += up.received
+            for name, f in up.frames.items():
+                seqs[name].append(f.seq)
+                ages_ms.append((time.time_ns() - f.publish_ns) / 1e6)
+            assert set(up.markers) <= {"alice", "bob"}
+            end = time.monotonic() + 0.02  # 20 ms of "rendering" per tick
+            while time.monotonic() < end:
+                pass
+        assert polls > 40
+        # Four streams: at most four messages a poll, bar a skeleton, set, hello or stats.
+        assert received <= 4 * polls + 40, (received, polls)
+        for name in ("alice", "bob"):
+            assert len(seqs[name]) > polls // 2
+            assert all(b > a for a, b in itertools.pairwise(seqs[name]))
+            st = sub.subject(name)
+            assert st is not None and st.frame is not None and st.markers is not None
+            q, _ = pose(1 + (name == "bob"), st.frame.seq, 31)
+            np.testing.assert_array_equal(st.frame.rotations, q.astype(np.float32))
+            # Frames plus markers of a 500 Hz source: about 1000 messages a second.
+            assert 600.0 < st.rate_hz < 1400.0, st.rate_hz
+        assert np.median(ages_ms) < 25.0, np.percentile(ages_ms, [50, 90, 99])
+        assert sub.stats.missing == 0 and sub.stats.gaps == 0
+        assert sub.stats.superseded > 5 * received
+        assert sub.stats.rejected_total == 0, sub.stats.rejected
+        # Read every tick, the conflated sockets keep memory flat (unread, libzmq grows).
+        assert max(rss[len(rss) // 4 :]) - rss[len(rss) // 4] < 8 * 2**20
+
+
+def test_conflated_named_subjects_and_the_socket_budget(
+    eps: tuple[str, str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Named subjects open their streams at once; past the socket budget a stream comes on
+    the main socket instead, still delivered; other subjects are not received at all."""
+    import livemocap.bus.subscriber as subscriber_module
+
+    monkeypatch.setattr(subscriber_module, "_MAX_CONFLATED", 1)
+    front, back = eps
+    broker = Broker(front, back)
+    pub = Peer(["publish", "--endpoint", front, "--subjects", "alice,bob", "--rate", "200",
+                "--markers", "4"])  # fmt: skip
+    with running(broker, pub), LatestSubscriber(back, subjects=["alice"], conflate=True) as sub:
+        assert list(sub._streams) == [b"lm/frame/alice/", b"lm/markers/alice/"]
+        assert sub._streams[b"lm/markers/alice/"] is None  # over budget: the main socket
+        assert len(sub._stream_items) == 1
+        pub.expect("ready")
+        got: set[str] = set()
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and got != {"frame", "markers"}:
+            up = sub.poll(timeout=0.05)
+            got |= {"frame"} if "alice" in up.frames else set()
+            got |= {"markers"} if "alice" in up.markers else set()
+            assert "bob" not in up.frames and "bob" not in up.markers
+        assert got == {"frame", "markers"}
+        assert [s.subject for s in sub.subjects()] == ["alice"]
+        assert sub.stats.rejected_total == 0 and sub.stats.missing == 0
+
+
+def test_a_conflated_stream_dropped_by_an_oversized_frame_reconnects(ipc_dir: Path) -> None:
+    """libzmq closes a connection on a frame over ZMQ_MAXMSGSIZE and does not reconnect it; a
+    conflated stream's own monitor connects it again, and the stream's frames resume."""
+    ep = f"ipc://{ipc_dir}/raw"
+    ctx: zmq.Context = zmq.Context()
+    pub = ctx.socket(zmq.PUB)
+    pub.bind(ep)
+    sk = make_skeleton(8, seed=2)
+    sid = sk.content_id()
+    seq = itertools.count()
+
+    def frame() -> bytes:
+        q, root = pose(2, 0, 8)
+        t = time.time_ns()
+        return P.encode_frame("alice", sid, source=5, seq=next(seq), capture_ns=t,
+                              publish_ns=t, clock="realtime", root=root, rotations=q)  # fmt: skip
+
+    def until(sub: LatestSubscriber, cond, seconds: float) -> bool:  # type: ignore[no-untyped-def]
+        deadline = time.monotonic() + seconds
+        while time.monotonic() < deadline:
+            pub.send(P.encode(P.SkeletonMessage("alice", sk, sid, source=5)))
+            pub.send(frame())
+            sub.poll(timeout=0.02)
+            if cond():
+                return True
+        return False
+
+    try:
+        with LatestSubscriber(ep, conflate=True) as sub:
+            st = lambda: sub.subject("alice")  # noqa: E731
+            assert until(sub, lambda: st() is not None and st().frames > 3, 10)  # type: ignore[union-attr]
+            pub.send(b"lm/frame/alice/" + bytes(P.SOCKET_MAX_MESSAGE_BYTES + 16))
+            assert until(sub, lambda: sub.stats.dropped_connections == 1, 10)
+            before = st().frames  # type: ignore[union-attr]
+            assert until(sub, lambda: st().frames > before + 3, 10)  # type: ignore[union-attr]
+            assert sub.stats.rejected_total == 0
+    finally:
+        pub.close(0)
+        ctx.term()

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import msgpack
 import numpy as np
+import pytest
 
 from livemocap.bus import (
     Frame,
@@ -31,11 +32,15 @@ def _poll_until(sub: LatestSubscriber, cond, timeout: float) -> bool:  # type: i
     return False
 
 
-def test_producer_killed_and_restarted_consumer_recovers_alone(eps: tuple[str, str]) -> None:
+@pytest.mark.parametrize("conflate", [False, True], ids=["shared", "conflated"])
+def test_producer_killed_and_restarted_consumer_recovers_alone(
+    eps: tuple[str, str], conflate: bool
+) -> None:
     front, back = eps
     broker = Broker(front, back)
     first = Peer(["publish", "--endpoint", front, "--rate", "200"])
-    with running(broker, first), LatestSubscriber(back, stale_after=0.5) as sub:
+    sub = LatestSubscriber(back, stale_after=0.5, conflate=conflate)
+    with running(broker, first), sub:
         a = first.expect("ready")
         assert _poll_until(sub, lambda up: "alice" in up.frames, 10)
         state = sub.subject("alice")
@@ -61,17 +66,21 @@ def test_producer_killed_and_restarted_consumer_recovers_alone(eps: tuple[str, s
         assert sub.stats.rejected_total == 0
 
 
-def test_broker_killed_and_restarted_everyone_reconnects(eps: tuple[str, str]) -> None:
+@pytest.mark.parametrize("conflate", [False, True], ids=["shared", "conflated"])
+def test_broker_killed_and_restarted_everyone_reconnects(
+    eps: tuple[str, str], conflate: bool
+) -> None:
     front, back = eps
     broker = Broker(front, back)
     pub = Peer(["publish", "--endpoint", front, "--rate", "200"])
-    with running(pub), LatestSubscriber(back, stale_after=0.5) as sub:
+    with running(pub), LatestSubscriber(back, stale_after=0.5, conflate=conflate) as sub:
         with running(broker):
             ready = pub.expect("ready")
             assert _poll_until(sub, lambda up: "alice" in up.frames, 10)
             before = sub.latest_frame("alice")
             assert before is not None
             frames_before = sub.subject("alice").frames  # type: ignore[union-attr]
+            superseded_before = sub.stats.superseded
             broker.kill9()
         assert _poll_until(sub, lambda up: "alice" in up.stale, 5)
         assert sub.stats.disconnects >= 1
@@ -83,10 +92,12 @@ def test_broker_killed_and_restarted_everyone_reconnects(eps: tuple[str, str]) -
             assert after is not None
             # Same producer, never restarted: its numbering went on. What it sent while there
             # was no broker was queued (up to its high-water mark) and delivered after the
-            # reconnection, or is reported as missing: every number is accounted for.
+            # reconnection, or is reported as missing (conflated: superseded, as libzmq kept
+            # only the newest): every number is accounted for.
             assert after.source == before.source == ready["source"] and after.seq > before.seq
             frames = sub.subject("alice").frames - frames_before  # type: ignore[union-attr]
-            assert frames + sub.stats.missing == after.seq - before.seq
+            skipped = sub.stats.superseded - superseded_before if conflate else 0
+            assert frames + sub.stats.missing + skipped == after.seq - before.seq
             assert sub.stats.source_changes == 0 and sub.stats.reordered == 0
             assert sub.connected and sub.stats.rejected_total == 0
 

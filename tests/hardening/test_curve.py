@@ -58,6 +58,8 @@ def test_clients_without_the_right_keys_receive_nothing_and_are_counted(
 
         subs = {
             "render": LatestSubscriber(back, security=client("render")),
+            # The same with a conflated socket per stream: each one does its own handshake.
+            "render-conflated": LatestSubscriber(back, security=client("render"), conflate=True),
             # Authorized key, but it does not know the server's key (has another one).
             "wrong-server-key": LatestSubscriber(back, security=client("render", "impostor")),
             # A key pair the broker never authorized.
@@ -67,10 +69,14 @@ def test_clients_without_the_right_keys_receive_nothing_and_are_counted(
         frames = {k: 0 for k in subs}
         t0 = time.monotonic()
         # At least 4 s for the others to try, and until the authorized one has 100 frames.
-        while time.monotonic() - t0 < 30 and (frames["render"] < 100 or time.monotonic() - t0 < 4):
+        while time.monotonic() - t0 < 30 and (
+            min(frames["render"], frames["render-conflated"]) < 100 or time.monotonic() - t0 < 4
+        ):
             for name, s in subs.items():
                 frames[name] += len(s.poll(timeout=0.01).frames)
         assert frames["render"] >= 100, "the authorized client got no frames"
+        assert frames["render-conflated"] >= 100, "the conflated authorized client got no frames"
+        assert len(subs["render-conflated"]._stream_items) == 1  # the walker's frames
         for name in ("wrong-server-key", "unknown-client", "no-curve"):
             assert frames[name] == 0 and subs[name].stats.received == 0, name
         assert subs["unknown-client"].stats.handshake_failures > 0

@@ -25,7 +25,9 @@ import zmq
 
 from livemocap.bus.endpoints import DEFAULT_CONSUMER_ENDPOINT
 from livemocap.bus.protocol import (
+    KINDS,
     SOCKET_MAX_MESSAGE_BYTES,
+    STREAM_KINDS,
     Frame,
     Hello,
     Limits,
@@ -40,10 +42,11 @@ from livemocap.bus.protocol import (
     decode,
     merge_limits,
     subscriptions,
+    topic,
 )
 from livemocap.bus.rejects import RejectLog
 from livemocap.bus.security import BusSecurity, CurveAuthenticator, authenticator_for
-from livemocap.bus.transport import open_socket
+from livemocap.bus.transport import ConnectionMonitor, open_socket
 from livemocap.errors import BusError
 
 __all__ = [
@@ -67,6 +70,7 @@ KEPT_GAPS = 1000
 
 _KNOWN_SKELETONS = 64  # recent skeletons remembered by id, for frames still in flight
 _PENDING_SUBJECTS = 64  # streams that may hold frames waiting for their skeleton at once
+_MAX_CONFLATED = 32  # conflated streams with sockets of their own; further ones share the main
 
 
 @dataclass(slots=True, frozen=True)
@@ -172,6 +176,8 @@ class SubjectState:
     _frame_next: int = 0
     _markers_source: int = -1
     _markers_next: int = 0
+    _frames_conflated: bool = False
+    _markers_conflated: bool = False
 
 
 @dataclass(slots=True)
@@ -237,6 +243,7 @@ class _Subscriber:
         max_message_bytes: int | None = None,
         max_subjects: int | None = None,
         limits: Limits | None = None,
+        conflate: bool = False,
     ) -> None:
         self.security = security or BusSecurity()
         self.stale_after = float(stale_after)
@@ -256,6 +263,15 @@ class _Subscriber:
         self._rcvtimeo = -1
         self._next_monitor = 0
         self._pollitems: list[tuple[Any, int]] = []
+        # Conflated streams (see LatestSubscriber): subscription prefix -> its own socket (None:
+        # past _MAX_CONFLATED, the stream falls back to the main socket).
+        self._conflate = bool(conflate) and not bind
+        self._rcvhwm = rcvhwm
+        self._streams: dict[bytes, tuple[zmq.Socket[Any], ConnectionMonitor] | None] = {}
+        self._stream_items: list[tuple[Any, int]] = []
+        self._stream_monitors: list[ConnectionMonitor] = []
+        self._stream_turn = 0
+        self._stream_kinds: tuple[str, ...] = ()
         eps = [endpoints] if isinstance(endpoints, str) else list(endpoints)
         self._rejects = RejectLog(log, f"subscriber {','.join(eps)}")
         self.stats.rejected = self._rejects.counts
@@ -273,12 +289,85 @@ class _Subscriber:
                 max_message_bytes=SOCKET_MAX_MESSAGE_BYTES,
                 rcvhwm=rcvhwm,
             )
-            for prefix in subscriptions(kinds, subjects):
+            names = None if subjects is None else list(subjects)
+            if self._conflate:
+                prefixes = self._split_streams(kinds, names)
+            else:
+                prefixes = subscriptions(kinds, names)
+            for prefix in prefixes:
                 self._sock.setsockopt(zmq.SUBSCRIBE, prefix)
             self._pollitems = [(self._sock, zmq.POLLIN)]
         except BaseException:
+            self._close_streams()
             self._terminate()
             raise
+
+    # ------------------------------------------------------------------ conflated streams
+
+    def _split_streams(
+        self, kinds: Iterable[str] | None, subjects: list[str] | None
+    ) -> list[bytes]:
+        """The main socket's prefixes once frames and markers go to per-stream sockets; opens
+        the streams of named subjects now (others open when their skeleton or set arrives)."""
+        if kinds is not None:
+            wanted: tuple[str, ...] = tuple(kinds)
+        else:
+            wanted = KINDS if subjects is None else STREAM_KINDS
+        self._stream_kinds = tuple(k for k in ("frame", "markers") if k in wanted)
+        rest = [k for k in wanted if k not in self._stream_kinds]
+        for name in subjects or ():
+            for k in self._stream_kinds:
+                self._open_stream(topic(k, name))
+        return subscriptions(rest, subjects) if rest else []
+
+    def _open_stream(self, prefix: bytes) -> bool:
+        """Give one frame or markers stream its own ZMQ_CONFLATE socket (once); returns
+        whether it has one (False: past the budget, it comes on the main socket)."""
+        if prefix in self._streams:
+            return self._streams[prefix] is not None
+        if len(self._streams) >= _MAX_CONFLATED:
+            # Past the socket budget: the stream comes on the main socket, unconflated.
+            self._streams[prefix] = None
+            self._sock.setsockopt(zmq.SUBSCRIBE, prefix)
+            return False
+        sock, _, monitor = open_socket(
+            self._ctx,
+            zmq.SUB,
+            self.endpoints,
+            bind=False,
+            security=self.security,
+            max_message_bytes=SOCKET_MAX_MESSAGE_BYTES,
+            rcvhwm=self._rcvhwm,
+            options={zmq.CONFLATE: 1},
+        )
+        sock.setsockopt(zmq.SUBSCRIBE, prefix)
+        self._streams[prefix] = (sock, monitor)
+        self._stream_items.append((sock, zmq.POLLIN))
+        self._stream_monitors.append(monitor)
+        return True
+
+    def _close_streams(self) -> None:
+        for entry in self._streams.values():
+            if entry is not None:
+                entry[1].close()
+                entry[0].close(0)
+        self._streams.clear()
+        self._stream_items = []
+        self._stream_monitors = []
+
+    def _drain_streams(self, offset: int) -> int:
+        """One receive per conflated stream (each holds at most one message). A receive on
+        each socket costs less than asking zmq_poll which ones are ready first: at display
+        rate nearly all are."""
+        n = 0
+        for sock, _ in self._stream_items:
+            try:
+                data = sock.recv(zmq.NOBLOCK)
+            except zmq.Again:
+                continue
+            n += 1
+            self._ingest(data, time.time_ns(), offset)
+        return n
 
     # ------------------------------------------------------------------ queries
 
@@ -311,7 +400,10 @@ class _Subscriber:
         nb = zmq.NOBLOCK
         n = 0
         offset = time.monotonic_ns() - time.time_ns()
-        if timeout > 0 and max_messages > 0:
+        if timeout > 0 and max_messages > 0 and self._stream_items:
+            # Frames come on their own sockets: wait on all of them, then read without waiting.
+            zmq.zmq_poll(self._pollitems + self._stream_items, max(1, int(timeout * 1000)))
+        elif timeout > 0 and max_messages > 0:
             # A blocking receive with a timeout wakes up as fast as bare ZeroMQ can.
             ms = max(1, int(timeout * 1000))
             if ms != self._rcvtimeo:
@@ -333,6 +425,8 @@ class _Subscriber:
                     break
                 n += 1
                 self._ingest(data, time.time_ns(), offset)
+        if self._stream_items:
+            n += self._drain_streams(offset)
         self.stats.received += n
         now = time.monotonic_ns()
         if now >= self._next_monitor:
@@ -341,8 +435,15 @@ class _Subscriber:
             self._monitor.poll()
             self.stats.connected = self._monitor.ready
             self.stats.disconnects = self._monitor.disconnects
-            self.stats.dropped_connections = self._monitor.dropped
+            self.stats.dropped_connections = self._monitor.dropped + sum(
+                m.dropped for m in self._stream_monitors
+            )
             self.stats.handshake_failures = self._monitor.handshake_failures
+            if self._stream_items:
+                # One stream's monitor per look, in turn: it only has to re-connect a stream
+                # connection libzmq dropped (an oversized frame), and each look is a syscall.
+                self._stream_turn = (self._stream_turn + 1) % len(self._stream_items)
+                self._stream_monitors[self._stream_turn].poll()
         self._check_stale(now)
         return n
 
@@ -431,6 +532,12 @@ class _Subscriber:
             if source >= 0:
                 self.stats.source_changes += 1
                 self._event(SourceChanged(kind, msg.subject, source, msg.source, msg.seq))
+        elif msg.seq > expected and (st._frames_conflated if is_frame else st._markers_conflated):
+            # libzmq kept only the newest: the skipped ones were superseded, not lost, and
+            # count towards the subject's rate.
+            skipped = msg.seq - expected
+            self.stats.superseded += skipped
+            st._window_count += skipped
         elif msg.seq > expected:
             gap = Gap(kind, msg.subject, msg.source, expected, msg.seq - 1)
             self.stats.gaps += 1
@@ -501,12 +608,16 @@ class _Subscriber:
         self._by_id.move_to_end(msg.skeleton_id)
         while len(self._by_id) > _KNOWN_SKELETONS:
             self._by_id.popitem(last=False)
+        if "frame" in self._stream_kinds:
+            st._frames_conflated = self._open_stream(topic("frame", msg.subject))
         self._deliver_skeleton(st, msg, raw, changed)
         self._release(("frame", msg.subject), st)
 
     def _on_markerset(self, st: SubjectState, msg: MarkerSet, raw: bytes) -> None:
         changed = st.markerset is None or st.markerset.label_set_id != msg.label_set_id
         st.markerset = msg
+        if "markers" in self._stream_kinds:
+            st._markers_conflated = self._open_stream(topic("markers", msg.subject))
         self._deliver_markerset(st, msg, raw, changed)
         self._release(("markers", msg.subject), st)
 
@@ -595,6 +706,7 @@ class _Subscriber:
         self._closed = True
         self._monitor.close()
         self._sock.close(0)
+        self._close_streams()
         self._terminate()
 
     def _terminate(self) -> None:
@@ -670,6 +782,14 @@ class LatestSubscriber(_Subscriber):
             further subjects are counted as ``too-many-subjects``.
         limits: every resource limit (:class:`~livemocap.bus.protocol.Limits`; default the
             protocol's); each violation is dropped and counted under its own reason.
+        conflate: give each subject's frame and markers stream a socket of its own with
+            ``ZMQ_CONFLATE``, so that libzmq keeps only the newest message of each and a poll
+            decodes one message per stream, however fast the sources send (connecting only;
+            ignored with ``bind``). The streams open when their skeleton or marker set arrives
+            (at once for named ``subjects``), up to 32; further ones share the main socket.
+            Skipped sequence numbers then count as ``superseded``, not as gaps, and still
+            count towards ``rate_hz``. The main socket subscribes to the kinds by name, so
+            bytes that are no livemocap message are not received (nor counted).
     """
 
     def __init__(
@@ -685,6 +805,7 @@ class LatestSubscriber(_Subscriber):
         max_message_bytes: int | None = None,
         max_subjects: int | None = None,
         limits: Limits | None = None,
+        conflate: bool = False,
     ) -> None:
         super().__init__(
             endpoints,
@@ -697,6 +818,7 @@ class LatestSubscriber(_Subscriber):
             max_message_bytes=max_message_bytes,
             max_subjects=max_subjects,
             limits=limits,
+            conflate=conflate,
         )
         self._update = Update()
 

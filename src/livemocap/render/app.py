@@ -987,11 +987,21 @@ class BusFeed:
     ) -> BusFeed:
         """Subscribe to ``endpoint`` (a broker's consumer side, or a publisher bound there);
         ``limits``: the subscriber's :class:`~livemocap.bus.protocol.Limits` (default the
-        protocol's)."""
+        protocol's).
+
+        Each subject's frames and markers come on a conflating socket of their own: libzmq
+        keeps only the newest of each, so a drain decodes one message per stream however fast
+        the sources send (16 messages a 60 Hz frame for 8 subjects at 120 Hz become 8).
+        """
         from livemocap.bus.subscriber import LatestSubscriber
 
         sub = LatestSubscriber(
-            endpoint, subjects=subjects, stale_after=stale_after, security=security, limits=limits
+            endpoint,
+            subjects=subjects,
+            stale_after=stale_after,
+            security=security,
+            limits=limits,
+            conflate=True,
         )
         return cls(sub, endpoint if isinstance(endpoint, str) else ",".join(endpoint))
 
