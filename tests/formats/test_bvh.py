@@ -13,6 +13,7 @@ from livemocap.errors import BVHError, LivemocapError
 from livemocap.formats import bvh
 from livemocap.kinematics import world_positions
 from livemocap.transforms import quat
+from livemocap.transforms.axes import guess_units
 from tests.bvh_reference import reference_world_positions
 from tests.conftest import need_file, shared_params
 
@@ -65,7 +66,7 @@ def test_real_file_facts(shared_data: Path) -> None:
     assert s.n_frames == 120 and not s.skeleton.end_site.any()
     b = bvh.read_bvh(shared_data / "bvh" / "01-01 v01.bvh")
     assert sum(len(ch) == 6 for ch in b.skeleton.channels) == 30
-    assert bvh.guess_units(b.skeleton)[0] == "m"
+    assert guess_units(b.skeleton)[0] == "m"
 
 
 def test_real_files_in_bvhio_conventions(shared_data: Path, tmp_path: Path) -> None:

@@ -10,12 +10,13 @@ import numpy as np
 import pytest
 
 from livemocap.errors import SkinningError
-from livemocap.formats.bvh import read_bvh, rest_positions
+from livemocap.formats.bvh import read_bvh
 from livemocap.kinematics import world_positions
 from livemocap.model import Skeleton
 from livemocap.skinning import retarget
 from livemocap.synthetic import default_skeleton, walk_clip
 from livemocap.transforms import axes, quat
+from livemocap.transforms.axes import rest_positions
 from tests.conftest import need_file, shared_params
 
 

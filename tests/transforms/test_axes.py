@@ -11,7 +11,7 @@ from livemocap.errors import LivemocapError
 from livemocap.formats import bvh
 from livemocap.kinematics import world_positions
 from livemocap.transforms import quat
-from livemocap.transforms.axes import basis_rotation, convert_clip, unit_scale
+from livemocap.transforms.axes import basis_rotation, convert_clip, guess_units, unit_scale
 
 
 def test_basis_rotations() -> None:
@@ -29,13 +29,13 @@ def test_basis_rotations() -> None:
 
 def test_blender_z_up_metres_to_y_up_cm(shared_data: Path) -> None:
     clip = bvh.read_bvh(shared_data / "bvh" / "01-01 v01.bvh")
-    assert bvh.guess_units(clip.skeleton)[2] == 2  # Z up
+    assert guess_units(clip.skeleton)[2] == 2  # Z up
     out = convert_clip(clip, up_from="z", up_to="y", unit_to="cm")
     assert out.skeleton.units == "cm"
     c = basis_rotation("z", "y")
     want = 100.0 * quat.rotate(c, world_positions(clip))
     assert np.abs(world_positions(out) - want).max() < 1e-9
-    unit, height, up = bvh.guess_units(out.skeleton)
+    unit, height, up = guess_units(out.skeleton)
     assert up == 1 and unit == "cm" and height == pytest.approx(159.6, abs=0.5)
     # Round trip back.
     back = convert_clip(out, up_from="y", up_to="z", unit_to="m")

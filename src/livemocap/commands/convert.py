@@ -93,8 +93,9 @@ LONG_CLIP = 1000
 
 def run(args: argparse.Namespace) -> int:
     """Convert ``args.input`` to ``args.output``."""
-    from livemocap.formats.bvh import guess_units, read_bvh, write_bvh
+    from livemocap.formats.bvh import read_bvh, write_bvh
     from livemocap.skinning import retarget
+    from livemocap.transforms.axes import guess_units
 
     if args.input.suffix.lower() != ".bvh":
         raise LivemocapError(f"{args.input}: expected a .bvh file")

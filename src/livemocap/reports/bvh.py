@@ -10,7 +10,7 @@ from livemocap.errors import LivemocapError
 from livemocap.formats import bvh
 from livemocap.kinematics import world_positions
 from livemocap.model import Clip
-from livemocap.transforms.axes import METRES_PER_UNIT
+from livemocap.transforms.axes import METRES_PER_UNIT, guess_units
 
 __all__ = ["describe", "export", "positions_table"]
 
@@ -22,7 +22,7 @@ def describe(path: Path, *, additive: bool = False) -> str:
     and unit guess, and every warning (including bones the replace reading collapses)."""
     clip = bvh.read_bvh(path, additive=additive)
     sk = clip.skeleton
-    unit, height, up = bvh.guess_units(sk)
+    unit, height, up = guess_units(sk)
     scale = METRES_PER_UNIT.get(unit)
     lines = [f"{path}", ""]
     n_end = int(sk.end_site.sum())

@@ -32,10 +32,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from livemocap.errors import SkinningError
-from livemocap.formats.bvh import rest_positions
 from livemocap.model import Clip, Skeleton
 from livemocap.skinning.mannequin import _side, body_frame, bone_kinds
 from livemocap.transforms import axes, quat
+from livemocap.transforms.axes import rest_positions
 
 __all__ = [
     "RestPoseReport",

@@ -36,7 +36,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from livemocap.errors import SourceError
-from livemocap.formats.bvh import guess_units, read_bvh
+from livemocap.formats.bvh import read_bvh
 from livemocap.model import ROTATION_CHANNELS, Skeleton
 from livemocap.sources.receiver import (
     BusSink,
@@ -47,7 +47,7 @@ from livemocap.sources.receiver import (
     subject_name,
 )
 from livemocap.transforms import quat
-from livemocap.transforms.axes import convert_skeleton, unit_scale
+from livemocap.transforms.axes import convert_skeleton, guess_units, unit_scale
 
 __all__ = [
     "BINARY_HEADER",

@@ -373,7 +373,7 @@ def _convert_at_source(clip: Clip, opts: ReplayOptions) -> tuple[Clip, str]:
 
     The file's up axis and unit are guessed once from its rest pose unless the options say them.
     """
-    from livemocap.formats.bvh import guess_units
+    from livemocap.transforms.axes import guess_units
 
     unit, _, up_index = guess_units(clip.skeleton)
     src_up = opts.up or ("z" if up_index == 2 else "y")

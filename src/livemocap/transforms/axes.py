@@ -22,6 +22,8 @@ __all__ = [
     "change_basis",
     "convert_clip",
     "convert_skeleton",
+    "guess_units",
+    "rest_positions",
     "unit_scale",
 ]
 
@@ -130,3 +132,50 @@ def convert_clip(
     sk = convert_skeleton(clip.skeleton, c, scale, unit_to or clip.skeleton.units)
     rot, trans = change_basis(clip.rotations, clip.translations, c, scale)
     return Clip(sk, clip.frame_time, rot, trans, list(clip.warnings))
+
+
+# Height in file units of a standing adult, per unit, used to guess the unit of a file.
+_UNIT_RANGES: tuple[tuple[str, float, float], ...] = (
+    ("m", 0.8, 2.5),
+    ("dm", 8.0, 25.0),
+    ("cmu", 25.0, 45.0),
+    ("inch", 45.0, 100.0),
+    ("cm", 100.0, 250.0),
+    ("mm", 800.0, 2500.0),
+)
+
+
+def rest_positions(skeleton: Skeleton) -> FloatArray:
+    """(J, 3) world positions of the rest pose (all channels zero), in skeleton units."""
+    pos = np.zeros((skeleton.n_joints, 3))
+    for j, p in enumerate(skeleton.parents.tolist()):
+        pos[j] = skeleton.offsets[j] + (pos[p] if p >= 0 else 0.0)
+    return pos
+
+
+def guess_units(skeleton: Skeleton) -> tuple[str, float, int]:
+    """Guess the length unit from the rest-pose height of a (human) skeleton.
+
+    Returns:
+        (unit, height, up_axis): unit is "m", "dm", "cmu" (CMU's 1/0.45 inch), "inch", "cm",
+        "mm" or "unknown"; height is the rest-pose extent along the up axis in file units; the
+        up axis (0, 1 or 2) is the axis of largest rest-pose extent.
+    """
+    pos = rest_positions(skeleton)
+    if len(pos) < 2:
+        return "unknown", 0.0, 1
+    extent = pos.max(axis=0) - pos.min(axis=0)
+    # In a T-pose the arm span rivals the height, so prefer the root-to-head direction when a
+    # joint is named like a head; else the axis of largest extent.
+    heads = [j for j, n in enumerate(skeleton.names) if "head" in n.lower()]
+    roots = np.flatnonzero(skeleton.parents < 0)
+    if heads:
+        rise = np.abs(pos[heads[0]] - pos[int(roots[0])])
+        up = int(np.argmax(rise))
+    else:
+        up = int(np.argmax(extent))
+    height = float(extent[up])
+    for name, lo, hi in _UNIT_RANGES:
+        if lo <= height <= hi:
+            return name, height, up
+    return "unknown", height, up

@@ -19,10 +19,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from livemocap.errors import SourceError
-from livemocap.formats.bvh import rest_positions
 from livemocap.sources.emitters.bone_map import map_body
 from livemocap.sources.emitters.emitter import Emitter, PreparedClip
 from livemocap.transforms import quat
+from livemocap.transforms.axes import rest_positions
 
 __all__ = [
     "MVN_SEGMENT_KEYS",

@@ -16,9 +16,9 @@ import socket
 
 import numpy as np
 
-from livemocap.formats.bvh import rest_positions
 from livemocap.sources.emitters.bone_map import map_body
 from livemocap.sources.emitters.emitter import Emitter, PreparedClip
+from livemocap.transforms.axes import rest_positions
 
 __all__ = ["ROKOKO_JOINT_KEYS", "RokokoStreamer", "encode_frame"]
 
