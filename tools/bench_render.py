@@ -198,10 +198,9 @@ def bench_live(seconds: float, size: tuple[int, int], bodies: bool) -> None:
     msgs = np.asarray([x["messages"] for x in rows])
     drain = np.asarray([x["drain"] for x in rows])
     per_msg = float(np.median(drain[msgs > 0] / msgs[msgs > 0])) if (msgs > 0).any() else 0.0
-    at60 = per_msg * 8 * 120 / 60 + pct([x["pose"] + x["fk"] + x["upload"] for x in rows], 50)
     print(
-        f"  drained {np.median(msgs):.0f} messages per frame (p50), {per_msg * 1e3:.1f} us each;"
-        f" at a full 60 Hz (16 per frame) Python-side work would be about {at60:.3f} ms"
+        f"  drained {np.median(msgs):.0f} messages per frame (p50; the renderer's subscriber "
+        f"conflates each stream), {per_msg * 1e3:.1f} us each with its push"
     )
     print(f"  {'bookkeeping, text, draw list':28s} {pct(other, 50):8.3f} {pct(other, 99):8.3f}")
     for key in ("submit", "gpu", "total"):
