@@ -393,3 +393,34 @@ def test_a_conflated_stream_dropped_by_an_oversized_frame_reconnects(ipc_dir: Pa
     finally:
         pub.close(0)
         ctx.term()
+
+
+def test_a_stream_socket_that_cannot_open_falls_back_to_the_main_socket(
+    eps: tuple[str, str], monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    """Out of descriptors (say) when a stream's socket opens inside a poll: the poll goes on,
+    says why once, and the stream arrives on the main socket."""
+    import livemocap.bus.subscriber as subscriber_module
+    from livemocap.errors import BusError
+
+    real = subscriber_module.open_socket
+
+    def refuse_conflated(*args, **kwargs):  # type: ignore[no-untyped-def]
+        if (kwargs.get("options") or {}).get(zmq.CONFLATE):
+            raise BusError("cannot open a socket: Too many open files")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(subscriber_module, "open_socket", refuse_conflated)
+    front, back = eps
+    broker = Broker(front, back)
+    pub = Peer(["publish", "--endpoint", front, "--rate", "200"])
+    with running(broker, pub), LatestSubscriber(back, conflate=True) as sub:
+        pub.expect("ready")
+        deadline = time.monotonic() + 10
+        frames = 0
+        while time.monotonic() < deadline and frames < 20:
+            frames += len(sub.poll(timeout=0.05).frames)
+        assert frames >= 20
+        assert sub._streams == {b"lm/frame/alice/": None} and not sub._stream_items
+        assert "shares the main one" in caplog.text
+        assert sub.stats.rejected_total == 0 and sub.stats.missing == 0

@@ -47,7 +47,7 @@ from livemocap.bus.protocol import (
 from livemocap.bus.rejects import RejectLog
 from livemocap.bus.security import BusSecurity, CurveAuthenticator, authenticator_for
 from livemocap.bus.transport import ConnectionMonitor, open_socket
-from livemocap.errors import BusError
+from livemocap.errors import BusError, LivemocapError
 
 __all__ = [
     "Event",
@@ -325,22 +325,32 @@ class _Subscriber:
         whether it has one (False: past the budget, it comes on the main socket)."""
         if prefix in self._streams:
             return self._streams[prefix] is not None
-        if len(self._streams) >= _MAX_CONFLATED:
-            # Past the socket budget: the stream comes on the main socket, unconflated.
+        sock = None
+        if len(self._streams) < _MAX_CONFLATED:
+            try:
+                sock, _, monitor = open_socket(
+                    self._ctx,
+                    zmq.SUB,
+                    self.endpoints,
+                    bind=False,
+                    security=self.security,
+                    max_message_bytes=SOCKET_MAX_MESSAGE_BYTES,
+                    rcvhwm=self._rcvhwm,
+                    options={zmq.CONFLATE: 1},
+                )
+                sock.setsockopt(zmq.SUBSCRIBE, prefix)
+            except (LivemocapError, zmq.ZMQError) as exc:
+                # Out of file descriptors, say: the stream still arrives, unconflated.
+                log.warning("no socket of its own for %r (%s): it shares the main one", prefix, exc)
+                if sock is not None:
+                    monitor.close()
+                    sock.close(0)
+                sock = None
+        if sock is None:
+            # Past the socket budget (or none could be opened): the main socket, unconflated.
             self._streams[prefix] = None
             self._sock.setsockopt(zmq.SUBSCRIBE, prefix)
             return False
-        sock, _, monitor = open_socket(
-            self._ctx,
-            zmq.SUB,
-            self.endpoints,
-            bind=False,
-            security=self.security,
-            max_message_bytes=SOCKET_MAX_MESSAGE_BYTES,
-            rcvhwm=self._rcvhwm,
-            options={zmq.CONFLATE: 1},
-        )
-        sock.setsockopt(zmq.SUBSCRIBE, prefix)
         self._streams[prefix] = (sock, monitor)
         self._stream_items.append((sock, zmq.POLLIN))
         self._stream_monitors.append(monitor)
