@@ -86,13 +86,16 @@ def _product_tensor() -> FloatArray:
 _C = _product_tensor()
 # Right multiplication by b as a matrix acting on a: a * b = QR(b) @ a, QR(b)[k, m] =
 # sum_l b[l] C[m, l, k]. For dual quaternions A * B, as a map on A = (ra, da), is
-# [[QR(rb), 0], [QR(db), QR(rb)]]; R8(B) = (B @ _R8_BASIS).reshape(8, 8).
+# [[QR(rb), 0], [QR(db), QR(rb)]]; R8(B) = (B @ _R8.reshape(8, 64)).reshape(8, 8).
 _QR_BASIS = np.einsum("mlk->lkm", _C)
 _R8 = np.zeros((8, 8, 8))
 _R8[:4, :4, :4] = _QR_BASIS
 _R8[:4, 4:, 4:] = _QR_BASIS
 _R8[4:, 4:, :4] = _QR_BASIS
-_R8_BASIS = _R8.reshape(8, 64)
+# The matrices are used transposed: composing as row vectors, ``A^T @ R8(b)^T``, is numpy's faster
+# stacked product for these tiny matrices (a vector-matrix product per row: 20 vs 29 us for
+# 304 joints, 3.6 vs 4.2 us for a level of 24).
+_R8T_BASIS = _R8.transpose(0, 2, 1).reshape(8, 64)
 # Bilinear products as two expanding matrix products, one elementwise product and one reducing
 # matrix product: BLAS calls on contiguous (N, k) arrays beat broadcasting over tiny axes.
 _EXPAND_T = np.kron(np.eye(3), np.ones((1, 4)))  # t (3) -> t_m repeated for l = 0..3
@@ -126,9 +129,10 @@ def dq_translation(dq: ArrayLike) -> FloatArray:
     return out
 
 
-def _right_matrices(dq: FloatArray) -> FloatArray:
-    """(N, 8, 8) matrices R8(b) with ``A * b == R8(b) @ A`` for (N, 8) dual quaternions b."""
-    return (dq @ _R8_BASIS).reshape(-1, 8, 8)
+def _right_matrices_t(dq: FloatArray) -> FloatArray:
+    """(N, 8, 8) transposed right-product matrices R8(b)^T of (N, 8) dual quaternions b:
+    ``A * b == R8(b) @ A``, so for A as a row vector ``A * b == A @ R8(b)^T``."""
+    return (dq @ _R8T_BASIS).reshape(-1, 8, 8)
 
 
 def style_code(slot: int, *, end_site: bool = False, stale: bool = False) -> float:
@@ -221,16 +225,17 @@ class Forest:
             return np.zeros((0, 8))
         order = self.order
         local = dual_quaternion(rotations[order], translations[order])
-        right = _right_matrices(local)
+        right_t = _right_matrices_t(local)
         world = self._world
         n = self.n_roots
         if root_frames is None:
             world[:n] = local[:n]
         else:
-            np.matmul(right[:n], root_frames[:, :, None], out=world[:n, :, None])
+            np.matmul(root_frames[:, None, :], right_t[:n], out=world[:n, None, :])
         for a, b, parent in self.levels:
-            # W_child = W_parent * L_child = R8(L_child) @ W_parent, a whole depth at once.
-            np.matmul(right[a:b], world[parent][:, :, None], out=world[a:b, :, None])
+            # W_child = W_parent * L_child = R8(L_child) @ W_parent, a whole depth at once (as
+            # rows: W_parent^T @ R8(L_child)^T).
+            np.matmul(world[parent][:, None, :], right_t[a:b], out=world[a:b, None, :])
         out: FloatArray = world[self.inverse]
         return out
 
@@ -411,8 +416,8 @@ class SkinPalette:
         inv[:, 1:4] *= -1.0
         inv[:, 5:8] *= -1.0
         j = self.joints(index)
-        # S = W * B^-1 = R8(B^-1) @ W.
-        self._unbind[j] = _right_matrices(inv)
+        # S = W * B^-1 = R8(B^-1) @ W; kept transposed, for S^T = W^T @ R8(B^-1)^T.
+        self._unbind[j] = _right_matrices_t(inv)
         self._texels[j, 3, :3] = render_bp
 
     def set_stale(self, index: int, stale: bool) -> None:
@@ -431,7 +436,7 @@ class SkinPalette:
             rot = _slerp_rows(rot, self._rotations_b, t)
             trans = trans + t[:, None] * (self._translations_b - trans)
         self.world = self.forest.world(rot, trans, self._root_frames)
-        skin = np.matmul(self._unbind, self.world[:, :, None])[:, :, 0]
+        skin = np.matmul(self.world[:, None, :], self._unbind)[:, 0, :]
         texels = self._texels
         texels[:, :2] = skin.reshape(-1, 2, 4)
         texels[:, 2, :3] = dq_translation(skin)
