@@ -223,8 +223,8 @@ class Forest:
         """
         if self.n_joints == 0:
             return np.zeros((0, 8))
-        order = self.order
-        local = dual_quaternion(rotations[order], translations[order])
+        # One gather of the 8-wide result rather than two of the inputs.
+        local = dual_quaternion(rotations, translations)[self.order]
         right_t = _right_matrices_t(local)
         world = self._world
         n = self.n_roots
