@@ -212,6 +212,24 @@ def test_hello_stats_control_round_trip() -> None:
     assert isinstance(rep, P.ControlReply) and (rep.ok, rep.error) == (False, "no such frame")
 
 
+def test_hello_subject_list_obeys_the_receivers_limits() -> None:
+    """A hello's subject list is held to the receiver's configured limits (subjects tracked,
+    subject length), each with its own reason, like the subjects it tracks."""
+    data = P.encode(
+        P.Hello("r1", "publisher", "1.0", "lm", "host", 42, 7,
+                ("a", "bb", "ccc", "dddd", "eeeee"), 1.0, source=3, publish_ns=9)
+    )  # fmt: skip
+    h = P.decode(data)
+    assert isinstance(h, P.Hello) and len(h.subjects) == 5
+    with pytest.raises(P.MessageError) as e:
+        P.decode(data, limits=P.Limits(max_subjects=4))
+    assert e.value.reason == "too-many-subjects" and "5 subjects" in str(e.value)
+    with pytest.raises(P.MessageError) as e:
+        P.decode(data, limits=P.Limits(max_subject_bytes=4))
+    assert e.value.reason == "subject-too-long" and "5 bytes" in str(e.value)
+    assert isinstance(P.decode(data, limits=P.Limits(max_subjects=5, max_subject_bytes=5)), P.Hello)
+
+
 def test_topics_and_prefix_subscriptions() -> None:
     assert P.topic("frame", "alice") == b"lm/frame/alice/"
     assert P.subscriptions() == [b""]

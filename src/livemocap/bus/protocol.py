@@ -1413,11 +1413,23 @@ def _decode_hello(subject: str, body: list[Any], lim: Limits) -> Hello:
     subjects = _get(m, "subjects", k)
     if type(subjects) is not list or len(subjects) > MAX_LIST_LEN:
         raise _schema(f"hello subjects must be a list of up to {MAX_LIST_LEN} names")
+    # The receiver's own limits, as for the subjects it tracks and the topics it parses.
+    if len(subjects) > lim.max_subjects:
+        raise MessageError(
+            "too-many-subjects",
+            f"hello lists {len(subjects)} subjects, the limit is {lim.max_subjects}",
+        )
     for s in subjects:
         try:
             check_subject(s)
         except MessageError:
             raise _schema(f"hello subjects contains an invalid subject {_show(s)}") from None
+        if len(s.encode("utf-8")) > lim.max_subject_bytes:
+            raise MessageError(
+                "subject-too-long",
+                f"hello lists a subject of {len(s.encode('utf-8'))} bytes, the limit is "
+                f"{lim.max_subject_bytes}",
+            )
     pid = _get(m, "pid", k)
     if type(pid) is not int or pid < 0:
         raise _schema(f"hello pid must be a non-negative integer, got {_show(pid)}")
