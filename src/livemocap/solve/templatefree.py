@@ -73,6 +73,11 @@ MAX_FRAMES = 300  # frames analysed at most (evenly spread over the calibration 
 DEFAULT_MARKER_DIAMETER_MM = 14.0  # when the file states none (a common size for gait)
 HINGE_HALF_WIDTH_MM = 0.0  # half a hinge's width beyond the marker radius: unknown, see docs
 HINGE_PASSES = 4  # refit passes (a hinge's plane uses its child's far end)
+# Bilateral symmetry (``symmetric=True``): see :func:`mirror_planes` and :func:`_refit_joints`.
+MIRROR_MM = 20.0  # RMS distance from a reflected parent marker to its partner, at most
+MIRROR_EXTENT = 0.2  # mirrored children's extents (furthest marker from the joint) agree this well
+MIRROR_RESIDUAL = 2.0  # the joint fit's residual is at most this times the worse side's (+ noise)
+MIRROR_MAX_MARKERS = 8  # parents with more markers are not searched (pairings grow factorially)
 
 
 @dataclass
@@ -92,6 +97,8 @@ class TemplateFreeFit:
             ``MAX_FRAMES``).
         deviation: (P, P) distance deviations between those markers.
         warnings: markers left out and why.
+        mirrors: pairs of segments (children of one parent) whose joints were fitted as each
+            other's mirror image (``symmetric=True``; empty otherwise).
     """
 
     names: list[str]
@@ -104,6 +111,7 @@ class TemplateFreeFit:
     rows: NDArray[np.int64]
     deviation: FloatArray
     warnings: list[str] = field(default_factory=list)
+    mirrors: list[tuple[int, int]] = field(default_factory=list)
 
 
 def analysis_rows(n_frames: int, rows: slice | None) -> NDArray[np.int64]:
@@ -232,6 +240,7 @@ def fit_template_free(
     parameters: Mapping[str, Any] | None = None,
     exclude: Sequence[str] = (),
     subject: str | None = None,
+    symmetric: bool = False,
 ) -> TemplateFreeFit:
     """Find segments, the segment tree and joint centres from marker motion alone.
 
@@ -241,6 +250,8 @@ def fit_template_free(
         parameters: the C3D file's parameters (to leave out model outputs).
         exclude: labels to leave out.
         subject: keep only labels with this subject prefix.
+        symmetric: fit mirrored ball joints (two alike children of a parent whose markers have
+            a plane of symmetry) as each other's mirror image; off by default, see docs/solve.md.
 
     Raises:
         SolveError: fewer than three usable markers, or no rigid group of three for a root.
@@ -290,7 +301,16 @@ def fit_template_free(
     ref = int(np.argmax(visible_all.sum(axis=1)))
     segments, left = _grow(pos, root, ref, dev, rigid, noise, joint_max)
     radius = marker_radius(parameters, mm)
-    _refit_joints(segments, pos, ref, dev, 2.0 * rigid, noise, radius + HINGE_HALF_WIDTH_MM * mm)
+    mirrors = _refit_joints(
+        segments,
+        pos,
+        ref,
+        dev,
+        2.0 * rigid,
+        noise,
+        radius + HINGE_HALF_WIDTH_MM * mm,
+        mirror_tol=MIRROR_MM * mm if symmetric else None,
+    )
     for m in left:
         warnings.append(f"marker {labels[m]!r} left out: it fits no joint of the segments found")
 
@@ -312,6 +332,7 @@ def fit_template_free(
         rows=sel,
         deviation=dev,
         warnings=warnings,
+        mirrors=mirrors,
     )
 
 
@@ -487,7 +508,8 @@ def _refit_joints(
     noise: float,
     offset: float,
     passes: int = HINGE_PASSES,
-) -> None:
+    mirror_tol: float | None = None,
+) -> list[tuple[int, int]]:
     """Refit every joint, parents first, once the tree is known.
 
     * A segment carrying the axis marker of its own distal joint (see :func:`axis_markers`)
@@ -499,32 +521,43 @@ def _refit_joints(
       segments can only sit on a hinge's axis): its centre is placed by :func:`hinge_centre`
       from that marker, ``offset`` towards the body's middle (the root's marker centroid)
       along the normal of the limb's flexion plane.
+    * With ``mirror_tol`` (markers' units), two ball joints that mirror each other (see
+      :func:`_mirror_fit`) are fitted jointly as one sphere fit in their parent's frame: one
+      side's tracks with the other's reflected through the parent's plane of symmetry, one
+      shared centre; the other side takes its reflection.
 
     Each refitted joint reframes its segment, so its children are refitted in the new frame.
     A hinge's flexion plane uses its child's far end, so the whole pass runs ``passes`` times.
+
+    Returns:
+        The mirrored pairs ``(i, j)`` of the last pass (segment indices, ``i < j``).
     """
     n_frames = pos.shape[0]
     middle = np.nanmean(pos[:, segments[0].markers], axis=1)
+    mirrors: list[tuple[int, int]] = []
     for _ in range(passes):
+        mirrors = []
+        mirrored: dict[int, FloatArray] = {}  # the second of a pair: its centre, already fitted
         for i in range(1, len(segments)):
             s = segments[i]
             p = segments[s.parent]
-            distal = [
-                m
-                for c in range(i + 1, len(segments))
-                if segments[c].parent == i
-                for m in axis_markers(segments, i, c, dev, tol)
-            ]
-            fit_with = sorted(set(distal)) or s.markers
             on_axis = axis_markers(segments, s.parent, i, dev, tol)
-            if on_axis:
-                prior = np.nanmean(_local_tracks(p.rot, p.origin, pos[:, on_axis]), axis=(0, 1))
+            tracks, prior = _joint_tracks(segments, i, pos, dev, tol, on_axis)
+            if i in mirrored:
+                c_local = mirrored.pop(i)
+                residual = _sphere_residual(tracks, c_local)
             else:
-                prior = _joint_prior(segments, s.parent)
-            tracks = _local_tracks(p.rot, p.origin, pos[:, fit_with])
-            c_local, residual, _ = sphere_centre(
-                [tracks[:, k] for k in range(len(fit_with))], prior, min_spread=noise
-            )
+                c_local, residual, _ = sphere_centre(
+                    [tracks[:, k] for k in range(tracks.shape[1])], prior, min_spread=noise
+                )
+                if mirror_tol is not None and not on_axis:
+                    found = _mirror_fit(
+                        segments, i, pos, dev, tol, noise, mirror_tol, c_local, tracks, prior
+                    )
+                    if found is not None:
+                        j, c_local, mirrored[j] = found
+                        mirrors.append((i, j))
+                        residual = _sphere_residual(tracks, c_local)
             if on_axis and offset > 0.0:
                 # The marker most rigid with the child: a one-marker child moving through a
                 # small arc can leave a second, off-axis marker within the tolerance.
@@ -556,6 +589,175 @@ def _refit_joints(
             s.joint = joint
             s.joint_local = c_local
             s.residual = _sphere_residual(tracks, c_local) if on_axis else residual
+    return mirrors
+
+
+def _joint_tracks(
+    segments: list[_Segment],
+    seg: int,
+    pos: FloatArray,
+    dev: FloatArray,
+    tol: float,
+    on_axis: list[int],
+) -> tuple[FloatArray, FloatArray]:
+    """The tracks (F, K, 3) in the parent's frame that a joint is fitted from (the segment's
+    distal axis markers, else all its markers: see :func:`_refit_joints`) and the prior (3,)
+    for directions they leave undetermined (the parent's axis marker, else its joint)."""
+    s = segments[seg]
+    p = segments[s.parent]
+    distal = [
+        m
+        for c in range(seg + 1, len(segments))
+        if segments[c].parent == seg
+        for m in axis_markers(segments, seg, c, dev, tol)
+    ]
+    fit_with = sorted(set(distal)) or s.markers
+    if on_axis:
+        prior = np.nanmean(_local_tracks(p.rot, p.origin, pos[:, on_axis]), axis=(0, 1))
+    else:
+        prior = _joint_prior(segments, s.parent)
+    return _local_tracks(p.rot, p.origin, pos[:, fit_with]), prior
+
+
+def _shape(segments: Sequence[_Segment], seg: int) -> tuple[Any, ...]:
+    """The shape of the subtree at ``seg``: its marker count and its children's shapes
+    (sorted), recursively."""
+    kids = [c for c in range(seg + 1, len(segments)) if segments[c].parent == seg]
+    return (len(segments[seg].markers), tuple(sorted(_shape(segments, c) for c in kids)))
+
+
+def reflect(points: FloatArray, normal: FloatArray, offset: float) -> FloatArray:
+    """Points (..., 3) reflected through the plane ``normal . x = offset`` (unit normal (3,))."""
+    out: FloatArray = points - 2.0 * (points @ normal - offset)[..., None] * normal
+    return out
+
+
+def _involutions(items: list[int]) -> list[list[tuple[int, int]]]:
+    """Every way of pairing some of ``items`` (the rest unpaired), the empty pairing included."""
+    if not items:
+        return [[]]
+    first, rest = items[0], items[1:]
+    out = _involutions(rest)  # ``first`` unpaired
+    for k, other in enumerate(rest):
+        out += [[(first, other), *tail] for tail in _involutions(rest[:k] + rest[k + 1 :])]
+    return out
+
+
+def mirror_planes(points: FloatArray, tol: float) -> list[tuple[float, FloatArray, float]]:
+    """Planes of symmetry of a rigid marker set, best first.
+
+    Every pairing of the markers (each marker paired with one other or left on the plane, at
+    least one pair) is tried: the plane's normal is the principal direction of the pairs'
+    differences, its offset the mean position along it of the pairs' midpoints and of the
+    unpaired markers. A pairing is kept when, reflected through its plane, the markers land on
+    their partners (an unpaired one on itself) within ``tol`` RMS.
+
+    Args:
+        points: (K, 3) marker positions in the segment's frame (K at most
+            ``MIRROR_MAX_MARKERS``; more, or any NaN, gives no plane).
+        tol: RMS reflection residual allowed, same units.
+
+    Returns:
+        ``(rms residual, unit normal (3,), offset)`` per plane kept, smallest residual first.
+    """
+    k = len(points)
+    if not 2 <= k <= MIRROR_MAX_MARKERS or not np.all(np.isfinite(points)):
+        return []
+    out: list[tuple[float, FloatArray, float]] = []
+    for pairs in _involutions(list(range(k))):
+        if not pairs:
+            continue
+        partner = np.arange(k)
+        for a, b in pairs:
+            partner[a], partner[b] = b, a
+        diff = np.array([points[a] - points[b] for a, b in pairs])
+        normal = np.linalg.eigh(diff.T @ diff)[1][:, -1]
+        offset = float(np.mean(0.5 * (points + points[partner]) @ normal))
+        rms = float(
+            np.sqrt(
+                np.mean(np.sum((reflect(points, normal, offset) - points[partner]) ** 2, axis=1))
+            )
+        )
+        if rms <= tol:
+            out.append((rms, normal, offset))
+    out.sort(key=lambda plane: plane[0])
+    return out
+
+
+def _mirror_fit(
+    segments: list[_Segment],
+    seg: int,
+    pos: FloatArray,
+    dev: FloatArray,
+    tol: float,
+    noise: float,
+    mirror_tol: float,
+    centre: FloatArray,
+    tracks: FloatArray,
+    prior: FloatArray,
+) -> tuple[int, FloatArray, FloatArray] | None:
+    """The mirror image of ball joint ``seg`` among its later siblings, fitted jointly with it.
+
+    Two children of one parent mirror each other when:
+
+    * their subtrees have the same shape (:func:`_shape`) and neither joint is a hinge;
+    * their extents (furthest marker from the fitted joint) agree within ``MIRROR_EXTENT``
+      (not every marker's distance: marker sets place wands asymmetrically on purpose);
+    * the parent's markers have a plane of symmetry (:func:`mirror_planes` within
+      ``mirror_tol``) through which one side's tracks, reflected, and the other's fit one
+      sphere: the joint fit's RMS residual is at most ``MIRROR_RESIDUAL`` times the worse
+      side's own, plus ``noise``. Of several planes (and siblings), the best-fitting is taken.
+
+    The pair is one sphere fit in the parent's frame: this joint's tracks and the other's
+    reflected through the plane, one centre. Gauss-Newton weighs each direction by how well
+    the motion determines it, so the well-determined directions of one side fix the poorly
+    determined ones of the other; directions neither side determines take the priors' mean.
+
+    Returns:
+        ``(sibling, centre (3,), sibling's centre (3,))`` in the parent's frame, or None.
+    """
+    s = segments[seg]
+    p = segments[s.parent]
+    shape = _shape(segments, seg)
+    siblings = [
+        j
+        for j in range(seg + 1, len(segments))
+        if segments[j].parent == s.parent
+        and _shape(segments, j) == shape
+        and not axis_markers(segments, s.parent, j, dev, tol)
+    ]
+    if not siblings:
+        return None
+    cloud = np.nanmean(_local_tracks(p.rot, p.origin, pos[:, p.markers]), axis=0)
+    planes = mirror_planes(cloud, mirror_tol)
+    if not planes:
+        return None
+
+    def extent(j: int, c: FloatArray) -> float:
+        own = _local_tracks(p.rot, p.origin, pos[:, segments[j].markers])
+        return float(np.nanmax(np.nanmean(np.linalg.norm(own - c, axis=-1), axis=0)))
+
+    ext = extent(seg, centre)
+    own = _sphere_residual(tracks, centre)
+    best: tuple[float, int, FloatArray, FloatArray, float] | None = None
+    for j in siblings:
+        tracks_j, prior_j = _joint_tracks(segments, j, pos, dev, tol, [])
+        c_j, res_j, _ = sphere_centre(
+            [tracks_j[:, k] for k in range(tracks_j.shape[1])], prior_j, min_spread=noise
+        )
+        if not abs(ext - extent(j, c_j)) <= MIRROR_EXTENT * max(ext, extent(j, c_j)):
+            continue
+        for _, normal, offset in planes:
+            both = [tracks[:, k] for k in range(tracks.shape[1])]
+            both += [reflect(tracks_j[:, k], normal, offset) for k in range(tracks_j.shape[1])]
+            start = 0.5 * (prior + reflect(prior_j, normal, offset))
+            joint, res, _ = sphere_centre(both, start, min_spread=noise)
+            if res <= MIRROR_RESIDUAL * max(own, res_j) + noise and (best is None or res < best[0]):
+                best = (res, j, joint, normal, offset)
+    if best is None:
+        return None
+    _, j, joint, normal, offset = best
+    return j, joint, reflect(joint, normal, offset)
 
 
 def _finite_mean(rows: FloatArray) -> FloatArray:
@@ -697,12 +899,18 @@ def template_free_solver(
     parameters: Mapping[str, Any] | None = None,
     exclude: Sequence[str] = (),
     subject: str | None = None,
+    symmetric: bool = False,
 ) -> Solver:
-    """A :class:`livemocap.solve.Solver` from :func:`fit_template_free`."""
+    """A :class:`livemocap.solve.Solver` from :func:`fit_template_free` (same arguments)."""
     from livemocap.solve.solver import TEMPLATE_FREE, _make_solver
 
     fit = fit_template_free(
-        markers, rows=rows, parameters=parameters, exclude=exclude, subject=subject
+        markers,
+        rows=rows,
+        parameters=parameters,
+        exclude=exclude,
+        subject=subject,
+        symmetric=symmetric,
     )
     where = {lab: i for i, lab in enumerate(markers.labels)}
     cols = [[where[m] for m in seg] for seg in fit.markers]
