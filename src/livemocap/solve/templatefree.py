@@ -19,7 +19,9 @@ capture data":
    the point nearest the parent's own joint. Once the tree is known the joints are refitted
    (see :func:`_refit_joints`); a hinge, a joint whose parent carries a marker rigid with the
    child (on its axis), is placed a marker radius inside that marker along the normal of the
-   limb's flexion plane (see :func:`hinge_centre`).
+   limb's flexion plane (see :func:`hinge_centre`). Optionally (``symmetric=True``), two
+   ball joints that mirror each other through their parent's plane of symmetry are fitted as
+   one (see :func:`_mirror_fit`).
 5. **Frames.** A segment with at least two markers is framed by its markers and its joint
    centre; a segment with one marker is a leaf aimed at it.
 6. **Names.** A segment most of whose markers belong to one segment of a known marker set gets
