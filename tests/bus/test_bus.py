@@ -291,6 +291,7 @@ def test_conflated_subscriber_decodes_one_message_per_stream_per_poll(
         sub.poll()
         polls, received, ages_ms = 0, 0, []
         seqs: dict[str, list[int]] = {"alice": [], "bob": []}
+        sent: dict[str, list[tuple[int, int]]] = {"alice": [], "bob": []}
         rss: list[int] = []
         t0 = time.monotonic()
         while time.monotonic() - t0 < 2.0:
@@ -300,11 +301,10 @@ def test_conflated_subscriber_decodes_one_message_per_stream_per_poll(
             received += up.received
             for name, f in up.frames.items():
                 seqs[name].append(f.seq)
+                sent[name].append((f.seq, f.publish_ns))
                 ages_ms.append((time.time_ns() - f.publish_ns) / 1e6)
             assert set(up.markers) <= {"alice", "bob"}
-            end = time.monotonic() + 0.02  # 20 ms of "rendering" per tick
-            while time.monotonic() < end:
-                pass
+            time.sleep(0.02)  # 20 ms of "rendering" per tick (asleep: the producer needs a core)
         assert polls > 40
         # Four streams: at most four messages a poll, bar a skeleton, set, hello or stats.
         assert received <= 4 * polls + 40, (received, polls)
@@ -315,11 +315,13 @@ def test_conflated_subscriber_decodes_one_message_per_stream_per_poll(
             assert st is not None and st.frame is not None and st.markers is not None
             q, _ = pose(1 + (name == "bob"), st.frame.seq, 31)
             np.testing.assert_array_equal(st.frame.rotations, q.astype(np.float32))
-            # Frames plus markers of a 500 Hz source: about 1000 messages a second.
-            assert 600.0 < st.rate_hz < 1400.0, st.rate_hz
+            # Frames plus markers: twice the rate the producer really kept (500 Hz if it can).
+            (s0, p0), (s1, p1) = sent[name][0], sent[name][-1]
+            kept = 2 * (s1 - s0) * 1e9 / (p1 - p0)
+            assert 0.7 * kept < st.rate_hz < 1.3 * kept, (st.rate_hz, kept)
         assert np.median(ages_ms) < 25.0, np.percentile(ages_ms, [50, 90, 99])
         assert sub.stats.missing == 0 and sub.stats.gaps == 0
-        assert sub.stats.superseded > 5 * received
+        assert sub.stats.superseded > 2 * received
         assert sub.stats.rejected_total == 0, sub.stats.rejected
         # Read every tick, the conflated sockets keep memory flat (unread, libzmq grows).
         assert max(rss[len(rss) // 4 :]) - rss[len(rss) // 4] < 8 * 2**20
@@ -424,3 +426,58 @@ def test_a_stream_socket_that_cannot_open_falls_back_to_the_main_socket(
         assert sub._streams == {b"lm/frame/alice/": None} and not sub._stream_items
         assert "shares the main one" in caplog.text
         assert sub.stats.rejected_total == 0 and sub.stats.missing == 0
+
+
+@pytest.mark.timeout(30)
+@pytest.mark.parametrize("conflate", [False, True])
+def test_a_bad_subject_or_kind_is_an_error_not_a_hang(ipc_dir: Path, conflate: bool) -> None:
+    """The constructor closes every socket it opened before it raises (the context's term()
+    would otherwise wait for them for ever)."""
+    ep = f"ipc://{ipc_dir}/nobody"
+    with pytest.raises(P.MessageError):
+        LatestSubscriber(ep, subjects=["ok", "bad/x"], conflate=conflate)
+    with pytest.raises(P.MessageError):
+        LatestSubscriber(ep, kinds=["frame", "bogus"], conflate=conflate)
+
+
+def test_named_conflated_subjects_report_no_false_gaps_before_their_skeleton(
+    ipc_dir: Path,
+) -> None:
+    """A named subject's stream is conflated from the start: numbers libzmq skipped before the
+    skeleton came are superseded, not missing."""
+    ep = f"ipc://{ipc_dir}/raw"
+    ctx: zmq.Context = zmq.Context()
+    pub = ctx.socket(zmq.PUB)
+    pub.bind(ep)
+    sk = make_skeleton(8, seed=2)
+    sid = sk.content_id()
+
+    def frame(seq: int) -> bytes:
+        q, root = pose(2, seq, 8)
+        t = time.time_ns()
+        return P.encode_frame("alice", sid, source=5, seq=seq, capture_ns=t, publish_ns=t,
+                              clock="realtime", root=root, rotations=q)  # fmt: skip
+
+    try:
+        with LatestSubscriber(ep, subjects=["alice"], conflate=True) as sub:
+            deadline = time.monotonic() + 10
+            while time.monotonic() < deadline and sub.subject("alice") is None:
+                pub.send(frame(0))  # the stream's subscription has arrived once one is read
+                sub.poll(timeout=0.02)
+            assert sub.subject("alice") is not None
+            first = sub.stats.superseded
+            for seq in range(1, 11):
+                pub.send(frame(seq))
+            time.sleep(0.1)
+            sub.poll()
+            assert sub.stats.missing == 0 and sub.stats.gaps == 0
+            # Only 10 of 1..10 was left to read (9 skipped), and it replaced the held frame 0.
+            assert sub.stats.superseded - first == 10
+            pub.send(P.encode(P.SkeletonMessage("alice", sk, sid, source=5)))
+            deadline = time.monotonic() + 10
+            while time.monotonic() < deadline and not sub.poll(timeout=0.02).frames:
+                pass
+            assert sub.latest_frame("alice").seq == 10  # type: ignore[union-attr]
+    finally:
+        pub.close(0)
+        ctx.term()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import struct
+from typing import Any
 
 import msgpack
 import numpy as np
@@ -384,6 +385,13 @@ def test_fuzz_never_raises_anything_but_message_error(rng: np.random.Generator) 
     assert outcomes["refused"] > 2000 and outcomes["ok"] > 0
 
 
+def _msg(capture_ns: int, source: int = 1, clock: str = "realtime") -> Any:
+    """What the rate window reads of a frame: its capture time, source and clock."""
+    from types import SimpleNamespace
+
+    return SimpleNamespace(capture_ns=capture_ns, source=source, clock=clock)
+
+
 def test_subject_rate_is_estimated_within_its_first_second() -> None:
     """A new subject's rate reads its frame rate after 0.2 s, not 0 Hz for a whole second."""
     from livemocap.bus.subscriber import LatestSubscriber, SubjectState
@@ -393,10 +401,10 @@ def test_subject_rate_is_estimated_within_its_first_second() -> None:
         st = SubjectState("s")
         t0 = 1_000_000_000_000
         for k in range(30):  # 100 Hz for 0.29 s
-            sub._fresh(st, t0 + k * 10_000_000, 5 + k * 10_000_000)
+            sub._fresh(st, t0 + k * 10_000_000, _msg(5 + k * 10_000_000))
         assert 95.0 < st.rate_hz < 105.0
         for k in range(30, 130):  # past one second: the full-window rate
-            sub._fresh(st, t0 + k * 10_000_000, 5 + k * 10_000_000)
+            sub._fresh(st, t0 + k * 10_000_000, _msg(5 + k * 10_000_000))
         assert 99.0 < st.rate_hz < 101.0
     finally:
         sub.close()
@@ -417,15 +425,35 @@ def test_subject_rate_is_the_source_rate_when_a_backlog_arrives_at_once() -> Non
             dt = int(1e9 / rate)
             backlog = int(rng.integers(5, 60))
             for k in range(backlog):  # all received within 1 us
-                sub._fresh(st, t0 + k, k * dt)
+                sub._fresh(st, t0 + k, _msg(k * dt))
             k0 = backlog
             for j in range(int(rate * 0.4)):  # then live for 0.4 s
                 k = k0 + j
-                sub._fresh(st, t0 + backlog + (j + 1) * dt, k * dt)
+                sub._fresh(st, t0 + backlog + (j + 1) * dt, _msg(k * dt))
             assert abs(st.rate_hz / rate - 1.0) < 0.02, (trial, rate, backlog, st.rate_hz)
         st = SubjectState("frozen")
         for k in range(40):  # 100 Hz as received, one capture time for all
-            sub._fresh(st, 10**12 + k * 10_000_000, 123)
+            sub._fresh(st, 10**12 + k * 10_000_000, _msg(123))
         assert 95.0 < st.rate_hz < 105.0
+    finally:
+        sub.close()
+
+
+def test_subject_rate_compares_capture_times_within_one_stream_only() -> None:
+    """A subject whose frames (realtime, one source) and markers (monotonic, another source)
+    alternate at 100 Hz each reads 200 Hz: capture times of different clocks are never
+    subtracted (their difference would read as a span of decades and a rate of 0)."""
+    from livemocap.bus.subscriber import LatestSubscriber, SubjectState
+
+    sub = LatestSubscriber("ipc:///tmp/livemocap-rate-test-unused")
+    try:
+        st = SubjectState("s")
+        t0 = 10**12
+        for k in range(260):
+            frame = k % 2 == 0
+            cap = 1_700_000_000 * 10**9 + k * 5_000_000 if frame else 3 * 10**9 + k * 5_000_000
+            msg = _msg(cap, 1 if frame else 2, "realtime" if frame else "monotonic")
+            sub._fresh(st, t0 + k * 5_000_000, msg)
+        assert 190.0 < st.rate_hz < 210.0, st.rate_hz
     finally:
         sub.close()

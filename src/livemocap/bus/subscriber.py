@@ -71,6 +71,7 @@ KEPT_GAPS = 1000
 _KNOWN_SKELETONS = 64  # recent skeletons remembered by id, for frames still in flight
 _PENDING_SUBJECTS = 64  # streams that may hold frames waiting for their skeleton at once
 _MAX_CONFLATED = 32  # conflated streams with sockets of their own; further ones share the main
+_MAX_RATE_SKIP = 1000  # skipped numbers one conflated message may add to its subject's rate
 
 
 @dataclass(slots=True, frozen=True)
@@ -170,6 +171,7 @@ class SubjectState:
     rate_hz: float = 0.0
     _window_start: int = 0
     _window_capture: int = 0
+    _window_key: tuple[type, int, str] | None = None
     _window_count: int = 0
     _n_joints: int = 0
     _frame_source: int = -1
@@ -185,7 +187,7 @@ class SubscriberStats:
     """Counters of a subscriber.
 
     Attributes:
-        received: messages read from the socket.
+        received: messages read from the socket (and the conflated streams' sockets).
         delivered: messages handed to the caller (or kept as newest).
         rejected: messages dropped, by reason code (see
             :class:`~livemocap.bus.protocol.MessageError`).
@@ -193,7 +195,9 @@ class SubscriberStats:
         missing: sequence numbers never received (sum of gap counts).
         gaps: gap events.
         source_changes: streams whose publisher instance changed.
-        superseded: frames/markers replaced by a newer one within one poll (LatestSubscriber).
+        superseded: frames/markers replaced by a newer one within one poll (LatestSubscriber);
+            on conflated streams also the sequence numbers libzmq skipped, which then include
+            any real losses (``missing`` cannot see those there).
         reordered: frames/markers whose sequence number was not above the previous one of the
             same stream and source (duplicates or out of order); delivered anyway.
         connected: connections with a completed handshake now open.
@@ -270,7 +274,6 @@ class _Subscriber:
         self._streams: dict[bytes, tuple[zmq.Socket[Any], ConnectionMonitor] | None] = {}
         self._stream_items: list[tuple[Any, int]] = []
         self._stream_monitors: list[ConnectionMonitor] = []
-        self._stream_turn = 0
         self._stream_kinds: tuple[str, ...] = ()
         eps = [endpoints] if isinstance(endpoints, str) else list(endpoints)
         self._rejects = RejectLog(log, f"subscriber {','.join(eps)}")
@@ -298,7 +301,12 @@ class _Subscriber:
                 self._sock.setsockopt(zmq.SUBSCRIBE, prefix)
             self._pollitems = [(self._sock, zmq.POLLIN)]
         except BaseException:
+            # Every socket must be closed before the context ends (term() waits for them): a
+            # bad subject or kind name is an error, never a hang.
             self._close_streams()
+            if hasattr(self, "_sock"):
+                self._monitor.close()
+                self._sock.close(0)
             self._terminate()
             raise
 
@@ -326,7 +334,7 @@ class _Subscriber:
         if prefix in self._streams:
             return self._streams[prefix] is not None
         sock = None
-        if len(self._streams) < _MAX_CONFLATED:
+        if len(self._stream_items) < _MAX_CONFLATED:
             try:
                 sock, _, monitor = open_socket(
                     self._ctx,
@@ -338,6 +346,8 @@ class _Subscriber:
                     rcvhwm=self._rcvhwm,
                     options={zmq.CONFLATE: 1},
                 )
+                # Exactly one prefix: with ZMQ_CONFLATE the outbound subscription queue is
+                # conflated too, so a second SUBSCRIBE would replace the first.
                 sock.setsockopt(zmq.SUBSCRIBE, prefix)
             except (LivemocapError, zmq.ZMQError) as exc:
                 # Out of file descriptors, say: the stream still arrives, unconflated.
@@ -366,17 +376,19 @@ class _Subscriber:
         self._stream_monitors = []
 
     def _drain_streams(self, offset: int) -> int:
-        """One receive per conflated stream (each holds at most one message). A receive on
-        each socket costs less than asking zmq_poll which ones are ready first: at display
-        rate nearly all are."""
+        """Everything the conflated streams hold: libzmq keeps the newest message per
+        connection, so one per stream and endpoint. A receive on each socket costs less than
+        asking zmq_poll which ones are ready first: at display rate nearly all are."""
         n = 0
+        per_socket = len(self.endpoints)
         for sock, _ in self._stream_items:
-            try:
-                data = sock.recv(zmq.NOBLOCK)
-            except zmq.Again:
-                continue
-            n += 1
-            self._ingest(data, time.time_ns(), offset)
+            for _ in range(per_socket):
+                try:
+                    data = sock.recv(zmq.NOBLOCK)
+                except zmq.Again:
+                    break
+                n += 1
+                self._ingest(data, time.time_ns(), offset)
         return n
 
     # ------------------------------------------------------------------ queries
@@ -449,11 +461,8 @@ class _Subscriber:
                 m.dropped for m in self._stream_monitors
             )
             self.stats.handshake_failures = self._monitor.handshake_failures
-            if self._stream_items:
-                # One stream's monitor per look, in turn: it only has to re-connect a stream
-                # connection libzmq dropped (an oversized frame), and each look is a syscall.
-                self._stream_turn = (self._stream_turn + 1) % len(self._stream_items)
-                self._stream_monitors[self._stream_turn].poll()
+            for m in self._stream_monitors:
+                m.poll()  # re-connects a stream connection libzmq dropped (an oversized frame)
         self._check_stale(now)
         return n
 
@@ -472,6 +481,11 @@ class _Subscriber:
                 )
                 return None
             st = self._subjects[subject] = SubjectState(subject)
+            if self._streams:
+                # Named subjects' streams opened before any skeleton: what comes on them first
+                # is conflated already.
+                st._frames_conflated = self._streams.get(topic("frame", subject)) is not None
+                st._markers_conflated = self._streams.get(topic("markers", subject)) is not None
         return st
 
     def _ingest(self, data: bytes, rx_rt: int, mono_offset: int) -> None:
@@ -547,7 +561,8 @@ class _Subscriber:
             # count towards the subject's rate.
             skipped = msg.seq - expected
             self.stats.superseded += skipped
-            st._window_count += skipped
+            # A wild jump (a producer's bug) must not read as a rate of 1e18 Hz.
+            st._window_count += min(skipped, _MAX_RATE_SKIP)
         elif msg.seq > expected:
             gap = Gap(kind, msg.subject, msg.source, expected, msg.seq - 1)
             self.stats.gaps += 1
@@ -561,24 +576,43 @@ class _Subscriber:
         else:
             st._markers_source, st._markers_next = msg.source, msg.seq + 1
 
-    def _fresh(self, st: SubjectState, now: int, capture_ns: int) -> None:
+    def _fresh(self, st: SubjectState, now: int, msg: Frame | Markers) -> None:
         if st.stale:
             st.stale = False
-            self._event(StaleChange(st.subject, False, (now - st.last_received_ns) / 1e9))
+            silent = max(0, now - st.last_received_ns)
+            self._event(StaleChange(st.subject, False, silent / 1e9))
             st._window_start = 0  # a new rate window: the silence is not part of the rate
-        st.last_received_ns = now
+        if now > st.last_received_ns:  # a released held message is older than what came since
+            st.last_received_ns = now
         if st._window_start == 0:
-            st._window_start, st._window_capture, st._window_count = now, capture_ns, 0
+            st._window_start, st._window_count = now, 0
+            st._window_capture, st._window_key = msg.capture_ns, (type(msg), msg.source, msg.clock)
             return
         st._window_count += 1
         elapsed = now - st._window_start
         if elapsed >= 1_000_000_000:
-            st.rate_hz = st._window_count * 1e9 / _span(elapsed, capture_ns - st._window_capture)
-            st._window_start, st._window_capture = now, capture_ns
-            st._window_count = 0
+            st.rate_hz = st._window_count * 1e9 / self._span(st, elapsed, msg)
+            st._window_start, st._window_count = now, 0
+            st._window_capture, st._window_key = msg.capture_ns, (type(msg), msg.source, msg.clock)
         elif st.rate_hz == 0.0 and elapsed >= 200_000_000:
             # An early estimate, so a new subject does not read 0 Hz for its first second.
-            st.rate_hz = st._window_count * 1e9 / _span(elapsed, capture_ns - st._window_capture)
+            st.rate_hz = st._window_count * 1e9 / self._span(st, elapsed, msg)
+
+    @staticmethod
+    def _span(st: SubjectState, received_ns: int, msg: Frame | Markers) -> int:
+        """The span a rate window covers, in ns: the longer of the receive span and the capture
+        span.
+
+        A consumer that drains a backlog (it was busy, or its first poll came late) receives
+        many messages at once; their capture times still say how fast the source sent them.
+        Capture times are compared only within one stream, source and clock (a subject's frames
+        and markers may come from different publishers and clocks); a capture clock that stood
+        still or went back (a restarted source) leaves the receive span.
+        """
+        if (type(msg), msg.source, msg.clock) != st._window_key:
+            return received_ns
+        captured = msg.capture_ns - st._window_capture
+        return captured if captured > received_ns else received_ns
 
     def _on_frame(self, st: SubjectState, frame: Frame, raw: bytes, now: int) -> None:
         sk = st.skeleton
@@ -593,7 +627,7 @@ class _Subscriber:
                 self._reject(exc)
                 return
         st.frames += 1
-        self._fresh(st, now, frame.capture_ns)
+        self._fresh(st, now, frame)
         self._deliver_frame(st, frame, raw)
 
     def _on_markers(self, st: SubjectState, markers: Markers, raw: bytes, now: int) -> None:
@@ -607,7 +641,7 @@ class _Subscriber:
             self._reject(exc)
             return
         st.marker_frames += 1
-        self._fresh(st, now, markers.capture_ns)
+        self._fresh(st, now, markers)
         self._deliver_markers(st, markers, raw)
 
     def _on_skeleton(self, st: SubjectState, msg: SkeletonMessage, raw: bytes) -> None:
@@ -726,16 +760,6 @@ class _Subscriber:
         self._ctx.term()
 
 
-def _span(received_ns: int, captured_ns: int) -> int:
-    """The span a rate window covers, in ns: the longer of the receive span and the capture span.
-
-    A consumer that drains a backlog (it was busy, or its first poll came late) receives many
-    messages at once; their capture times still say how fast the source sent them. A capture
-    clock that stood still or went back (a restarted source) leaves the receive span.
-    """
-    return captured_ns if captured_ns > received_ns else received_ns
-
-
 def _mono(msg: Frame | Markers) -> int:
     # Pending messages are aged by their receive time, converted to CLOCK_MONOTONIC.
     if msg.clock == "monotonic":
@@ -757,7 +781,7 @@ class Update:
         gaps: sequence gaps seen.
         source_changes: streams whose publisher instance changed (a producer restart).
         others: hello, stats and control messages received.
-        received: messages read from the socket.
+        received: messages read from the socket (and the conflated streams' sockets).
     """
 
     frames: dict[str, Frame] = field(default_factory=dict)
