@@ -44,9 +44,13 @@ def test_skeletons_frames_and_rejections(gl_ctx: Any) -> None:
         assert not r.push_frame("a", walk.rotations[0], translations=tr, seq=0, capture_ns=0)
         assert not r.push_frame("a", walk.rotations[0], [np.nan, 0.0, 0.0], seq=0, capture_ns=0)
         assert r.rejected_frames == 9
-        # float32 rounding (and a little more) is not a reason to refuse a pose
-        near = (walk.rotations[0] * (1.0 + 1e-4)).astype(np.float32)
-        assert r.push_frame("a", near, seq=0, capture_ns=time.time_ns())
+        # A squared norm within 2e-3 of 1 passes, per joint and whatever the joint count.
+        inside = walk.rotations[0] * np.sqrt(1.0 + 1.5e-3)
+        assert r.push_frame("a", inside, seq=0, capture_ns=time.time_ns())
+        outside = walk.rotations[0].copy()
+        outside[7] *= np.sqrt(1.0 + 2.5e-3)
+        assert not r.push_frame("a", outside, seq=0, capture_ns=time.time_ns())
+        assert r.rejected_frames == 10
         assert r.push_frame("a", walk.rotations[3], translations=walk.translations[3], seq=1,
                             capture_ns=time.time_ns())  # fmt: skip
         r.wait_bodies()

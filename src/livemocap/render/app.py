@@ -65,9 +65,9 @@ F32 = NDArray[np.float32]
 
 MODES = ("latest", "smooth")
 _HUD_INTERVAL_NS = 250_000_000
-#: A pushed pose is refused when the squared norm errors of its rotations sum past this: one
-#: quaternion 0.5 % off unit length, or many slightly off (float32 poses are ~1e-7 off).
-_NORM_TOLERANCE_SQ = 1e-4
+#: A pushed pose is refused when a rotation's squared norm is this far from 1 (0.1 % off unit
+#: length; float32 poses are ~1e-7 off), whatever the number of joints.
+_NORM_TOLERANCE = 2e-3
 
 
 @dataclass
@@ -365,11 +365,11 @@ class Renderer:
             self.rejected_frames += 1
             return False
         # The bus checks shapes, not values: a NaN or a quaternion far from unit length would
-        # draw nothing or a stretched body, so such a pose is refused (and said once). One sum
-        # of squares bounds every norm's error and catches NaN and inf in the same test; the
-        # renderer pushes every subject every frame, so this is kept to three numpy calls.
-        err = np.einsum("ij,ij->i", rot, rot) - 1.0
-        ok = float(err.dot(err)) < _NORM_TOLERANCE_SQ
+        # draw nothing or a stretched body, so such a pose is refused (and said once). The
+        # comparison is False for NaN, so one test per joint catches NaN and inf as well; the
+        # renderer pushes every subject every frame, so this is kept to a few numpy calls.
+        err = np.abs(np.einsum("ij,ij->i", rot, rot) - 1.0)
+        ok = bool(err.max() < _NORM_TOLERANCE)
         if ok and root is not None:
             r = root if type(root) is np.ndarray else np.asarray(root, dtype=np.float64)
             ok = math.isfinite(float(r.dot(r)))
@@ -377,20 +377,20 @@ class Renderer:
             ok = bool(np.isfinite(translations).all())
         if not ok:
             self.rejected_frames += 1
-            if s is not None and not s.warned:
+            if not s.warned:
                 s.warned = True
                 log.warning("%r: refused a frame with non-unit or non-finite values", subject)
             return False
         now = self.clock()
         sample = PoseSample(
-            seq,
-            capture_ns,
-            received_ns if received_ns is not None else _now(clock),
+            int(seq),
+            int(capture_ns),
+            int(received_ns) if received_ns is not None else _now(clock),
             clock,
             rot,
             None if root is None else np.asarray(root),
             None if translations is None else np.asarray(translations),
-            source,
+            int(source),
         )
         s.track.push(sample, now)
         s.last_rx = now
