@@ -33,6 +33,7 @@ skeleton's rest pose is that pose with every joint rotation the identity.
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
@@ -535,7 +536,10 @@ def _refit_joints(
         The mirrored pairs ``(i, j)`` of the last pass (segment indices, ``i < j``).
     """
     n_frames = pos.shape[0]
-    middle = np.nanmean(pos[:, segments[0].markers], axis=1)
+    with warnings.catch_warnings():
+        # Frames where every root marker is hidden give NaN (and numpy's "empty slice" warning).
+        warnings.simplefilter("ignore", RuntimeWarning)
+        middle = np.nanmean(pos[:, segments[0].markers], axis=1)
     mirrors: list[tuple[int, int]] = []
     for _ in range(passes):
         mirrors = []

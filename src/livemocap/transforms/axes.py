@@ -159,7 +159,8 @@ def guess_units(skeleton: Skeleton) -> tuple[str, float, int]:
     Returns:
         (unit, height, up_axis): unit is "m", "dm", "cmu" (CMU's 1/0.45 inch), "inch", "cm",
         "mm" or "unknown"; height is the rest-pose extent along the up axis in file units; the
-        up axis (0, 1 or 2) is the axis of largest rest-pose extent.
+        up axis (0, 1 or 2) is the axis along which the root rises most to the first joint named
+        like a head, or without one the axis of largest rest-pose extent.
     """
     pos = rest_positions(skeleton)
     if len(pos) < 2:
