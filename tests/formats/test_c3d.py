@@ -1016,3 +1016,23 @@ def test_writer_refuses_what_c3d_cannot_hold(tmp_path: Path, rng: np.random.Gene
         write_c3d(tmp_path / "x.c3d", clip)
     with pytest.raises(C3DError, match="cannot write"):
         write_c3d(tmp_path / "no" / "such" / "dir.c3d", make_clip(rng))
+
+
+def test_a_signalling_nan_coordinate_reads_as_nan_without_a_warning(
+    rng: np.random.Generator,
+) -> None:
+    """A damaged float file can hold a signalling NaN; widening it to float64 raises numpy's
+    "invalid" flag, which must not escape as a RuntimeWarning (the fuzzer saw it)."""
+    pts = synthetic_points(rng, 4, 3)
+    pts[1, 0, 0] = 1234.5
+    data = bytearray(Builder(points=pts).build())
+    marker = np.float32(1234.5).tobytes()
+    at = data.index(marker)
+    data[at : at + 4] = np.uint32(0x7FA00000).tobytes()  # a signalling NaN, little-endian
+    assert np.isnan(np.frombuffer(bytes(data[at : at + 4]), "<f4")[0])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        f = read(bytes(data))
+    assert np.isnan(f.markers.positions[1, 0]).all()
+    ok = np.isfinite(f.markers.positions)
+    assert ok.sum() == ok.size - 3  # that point only
