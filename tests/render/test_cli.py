@@ -91,9 +91,11 @@ def test_window_under_xvfb(tmp_path: Path) -> None:
 
 @pytest.mark.data
 @pytest.mark.timeout(120)
-def test_replay_bus_headless_renderer(tmp_path: Path) -> None:
+@pytest.mark.parametrize("shared", [False, True], ids=["conflated", "shared-socket"])
+def test_replay_bus_headless_renderer(tmp_path: Path, shared: bool) -> None:
     """01_01.bvh replayed on a bound ipc endpoint; the headless renderer subscribes, draws the
-    mannequin and reports capture-to-display latency from its HUD counters."""
+    mannequin and reports capture-to-display latency from its HUD counters. By default its
+    frames come on a conflating socket of their own; ``--shared-socket`` keeps them on one."""
     bvh = need_file(SHARED_DATA / "bvh" / "01_01.bvh")
     d = Path(os.environ.get("TMPDIR", "/tmp")) / f"lmr{os.getpid()}"
     d.mkdir(mode=0o700, exist_ok=True)
@@ -108,10 +110,12 @@ def test_replay_bus_headless_renderer(tmp_path: Path) -> None:
         snap, stats_path = tmp_path / "e2e.png", tmp_path / "e2e.json"
         p = livemocap("render", "--headless", "--endpoint", ep, "--frames", "40",
                       "--size", "320x240", "--snapshot", str(snap), "--stats", str(stats_path),
-                      "--wait", "30", timeout=90)  # fmt: skip
+                      "--wait", "30", *(["--shared-socket"] if shared else []),
+                      timeout=90)  # fmt: skip
         assert p.returncode == 0, p.stderr
         stats = json.loads(stats_path.read_text())
         assert stats["bus"]["connected"] and stats["bus"]["rejected"] == 0
+        assert stats["bus"]["streams"] == (0 if shared else 1)
         (subject,) = stats["subjects"]
         assert subject["name"] == "01_01" and subject["joints"] == 38
         assert subject["body"] == "mannequin" and not subject["stale"]

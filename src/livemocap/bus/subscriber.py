@@ -400,6 +400,11 @@ class _Subscriber:
         self.stats.connected = self._monitor.ready
         return self.stats.connected > 0
 
+    @property
+    def conflated_streams(self) -> int:
+        """Frame and markers streams that have a conflating socket of their own now."""
+        return len(self._stream_items)
+
     def subject(self, subject: str) -> SubjectState | None:
         """State of ``subject``, or None if nothing valid came from it yet."""
         return self._subjects.get(subject)

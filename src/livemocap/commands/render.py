@@ -120,6 +120,12 @@ def register(sub: Any) -> None:
         help="grey out a subject silent this long (default 1)",
     )
     p.add_argument(
+        "--shared-socket",
+        action="store_true",
+        help="receive every frame on one socket instead of a conflating socket per stream: "
+        "costs a decode per message, but the HUD's 'dropped' then tells losses from skips",
+    )
+    p.add_argument(
         "--marker-up", choices=["y", "z"], default="z", help="up axis of marker streams (z)"
     )
     p.add_argument("--no-body", action="store_true", help="skeleton overlay only")
@@ -196,6 +202,7 @@ def run(args: argparse.Namespace) -> int:
             stale_after=args.stale_after,
             security=security_from_args(args),
             limits=limits_from_args(args),
+            conflate=not args.shared_socket,
         )
         feed.endpoint = ",".join(endpoints)
     options = RunOptions(

@@ -838,6 +838,7 @@ class Renderer:
                 "rejected": snap.bus.rejected,
                 "missing": snap.bus.missing,
                 "superseded": snap.bus.superseded,
+                "streams": snap.bus.streams,
             },
             "subjects": [
                 {
@@ -983,14 +984,17 @@ class BusFeed:
         stale_after: float = 1.0,
         security: Any = None,
         limits: Any = None,
+        conflate: bool = True,
     ) -> BusFeed:
         """Subscribe to ``endpoint`` (a broker's consumer side, or a publisher bound there);
         ``limits``: the subscriber's :class:`~livemocap.bus.protocol.Limits` (default the
         protocol's).
 
-        Each subject's frames and markers come on a conflating socket of their own: libzmq
-        keeps only the newest of each, so a drain decodes one message per stream however fast
-        the sources send (16 messages a 60 Hz frame for 8 subjects at 120 Hz become 8).
+        With ``conflate`` (the default) each subject's frames and markers come on a conflating
+        socket of their own: libzmq keeps only the newest of each, so a drain decodes one
+        message per stream however fast the sources send (16 messages a 60 Hz frame for 8
+        subjects at 120 Hz become 8); losses on the way then count as skips. Without it every
+        message comes on one socket and is decoded, and losses are counted as such.
         """
         from livemocap.bus.subscriber import LatestSubscriber
 
@@ -1000,7 +1004,7 @@ class BusFeed:
             stale_after=stale_after,
             security=security,
             limits=limits,
-            conflate=True,
+            conflate=conflate,
         )
         return cls(sub, endpoint if isinstance(endpoint, str) else ",".join(endpoint))
 
@@ -1047,6 +1051,7 @@ class BusFeed:
             rejected=int(st.rejected_total),
             missing=int(st.missing),
             superseded=int(st.superseded),
+            streams=int(getattr(self.sub, "conflated_streams", 0)),
         )
         return int(up.received)
 

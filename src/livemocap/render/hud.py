@@ -51,6 +51,8 @@ class BusStatus:
         rejected: bad messages dropped.
         missing: sequence numbers never received (frames dropped on the way).
         superseded: frames replaced by a newer one of the same subject before they were read out.
+        streams: frame and markers streams on conflating sockets of their own (0: every
+            message comes on one socket, and ``missing`` counts losses apart from skips).
     """
 
     endpoint: str = ""
@@ -58,6 +60,7 @@ class BusStatus:
     rejected: int = 0
     missing: int = 0
     superseded: int = 0
+    streams: int = 0
 
 
 @dataclass(slots=True)
