@@ -481,3 +481,61 @@ def test_named_conflated_subjects_report_no_false_gaps_before_their_skeleton(
     finally:
         pub.close(0)
         ctx.term()
+
+
+def test_a_stale_subjects_stream_makes_room_for_a_new_one(
+    ipc_dir: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """With the socket budget full, a new subject's stream takes the socket of a stale one; the
+    stale one, back again, gets the main socket (the budget is full of live streams)."""
+    import livemocap.bus.subscriber as subscriber_module
+
+    monkeypatch.setattr(subscriber_module, "_MAX_CONFLATED", 1)
+    ep = f"ipc://{ipc_dir}/raw"
+    ctx: zmq.Context = zmq.Context()
+    pub = ctx.socket(zmq.PUB)
+    pub.bind(ep)
+    sk = make_skeleton(8, seed=2)
+    sid = sk.content_id()
+    seqs = {"a": itertools.count(), "b": itertools.count()}
+
+    def send(name: str) -> None:
+        q, root = pose(2, 0, 8)
+        t = time.time_ns()
+        pub.send(P.encode(P.SkeletonMessage(name, sk, sid, source=5)))
+        seq = next(seqs[name])
+        pub.send(P.encode_frame(name, sid, source=5, seq=seq, capture_ns=t, publish_ns=t,
+                                clock="realtime", root=root, rotations=q))  # fmt: skip
+
+    def until(sub: LatestSubscriber, names: list[str], cond, seconds: float = 10) -> bool:  # type: ignore[no-untyped-def]
+        deadline = time.monotonic() + seconds
+        while time.monotonic() < deadline:
+            for name in names:
+                send(name)
+            sub.poll(timeout=0.02)
+            if cond():
+                return True
+        return False
+
+    try:
+        with LatestSubscriber(ep, conflate=True, stale_after=0.3) as sub:
+            a = lambda: sub.subject("a")  # noqa: E731
+            b = lambda: sub.subject("b")  # noqa: E731
+            assert until(sub, ["a"], lambda: a() is not None and a().frames > 3)  # type: ignore[union-attr]
+            assert list(sub._streams) == [b"lm/frame/a/"] and sub.conflated_streams == 1
+            deadline = time.monotonic() + 5
+            while time.monotonic() < deadline and not a().stale:  # type: ignore[union-attr]
+                sub.poll(timeout=0.05)
+            assert a().stale  # type: ignore[union-attr]
+            assert until(sub, ["b"], lambda: b() is not None and b().frames > 3)  # type: ignore[union-attr]
+            assert sub._streams.get(b"lm/frame/b/") is not None  # a's socket went to b
+            assert b"lm/frame/a/" not in sub._streams and sub.conflated_streams == 1
+            before = a().frames  # type: ignore[union-attr]
+            assert until(sub, ["a", "b"], lambda: a().frames > before + 3)  # type: ignore[union-attr]
+            assert sub._streams[b"lm/frame/a/"] is None  # back, on the main socket
+            # (frames a published before its new subscription reached the publisher are
+            # rightly reported missing there: nobody asked for them)
+            assert sub.stats.rejected_total == 0
+    finally:
+        pub.close(0)
+        ctx.term()

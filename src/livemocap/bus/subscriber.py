@@ -41,6 +41,7 @@ from livemocap.bus.protocol import (
     check_markers,
     decode,
     merge_limits,
+    split_topic,
     subscriptions,
     topic,
 )
@@ -333,6 +334,8 @@ class _Subscriber:
         whether it has one (False: past the budget, it comes on the main socket)."""
         if prefix in self._streams:
             return self._streams[prefix] is not None
+        if len(self._stream_items) >= _MAX_CONFLATED:
+            self._evict_stale_stream()
         sock = None
         if len(self._stream_items) < _MAX_CONFLATED:
             try:
@@ -365,6 +368,29 @@ class _Subscriber:
         self._stream_items.append((sock, zmq.POLLIN))
         self._stream_monitors.append(monitor)
         return True
+
+    def _evict_stale_stream(self) -> None:
+        """Close the socket of one stream whose subject is stale, to make room for a new one: a
+        long-running renderer sees subjects come and go. The stream opens again when its
+        skeleton or marker set comes back (publishers repeat them every second or so)."""
+        for prefix, entry in self._streams.items():
+            if entry is None:
+                continue
+            kind, subject, _ = split_topic(prefix)
+            st = self._subjects.get(subject)
+            if st is None or not st.stale:
+                continue
+            sock, monitor = entry
+            del self._streams[prefix]
+            monitor.close()
+            sock.close(0)
+            self._stream_items = [item for item in self._stream_items if item[0] is not sock]
+            self._stream_monitors = [m for m in self._stream_monitors if m is not monitor]
+            if kind == "frame":
+                st._frames_conflated = False
+            else:
+                st._markers_conflated = False
+            return
 
     def _close_streams(self) -> None:
         for entry in self._streams.values():
