@@ -174,6 +174,40 @@ def test_keys_and_hud(gl_ctx: Any) -> None:
         r.close()
 
 
+def test_poses_valid_matches_a_pose_by_pose_check(rng: np.random.Generator) -> None:
+    """The all-at-once check equals checking each pose alone: unit norms within 2e-3 of 1
+    (squared), finite roots and translations, any mix of joint counts."""
+    from livemocap.render.app import poses_valid
+
+    def alone(rot: np.ndarray, root: np.ndarray | None, trans: np.ndarray | None) -> bool:
+        n = (rot.astype(np.float64) ** 2).sum(axis=1)
+        ok = bool(np.all(np.abs(n - 1.0) < 2e-3))
+        ok = ok and (root is None or bool(np.isfinite(root).all()))
+        return ok and (trans is None or bool(np.isfinite(trans).all()))
+
+    for trial in range(200):
+        poses = []
+        for _ in range(int(rng.integers(1, 9))):
+            j = int(rng.integers(1, 60))
+            rot = quat.normalize(rng.normal(size=(j, 4))).astype(np.float32)
+            what = rng.integers(0, 8)
+            if what == 1:
+                rot[rng.integers(0, j)] *= np.float32(1.0 + rng.uniform(0.0, 3e-3))
+            elif what == 2:
+                rot[rng.integers(0, j), rng.integers(0, 4)] = np.nan
+            elif what == 3:
+                rot[rng.integers(0, j), 0] = np.inf
+            root = rng.normal(size=3) if rng.random() < 0.8 else None
+            if root is not None and what == 4:
+                root[1] = np.nan
+            trans = rng.normal(size=(j, 3)) if rng.random() < 0.3 else None
+            if trans is not None and what == 5:
+                trans[0, 2] = np.inf
+            poses.append((rot, root, trans))
+        assert poses_valid(poses) == [alone(*p) for p in poses], trial
+    assert poses_valid([]) == []
+
+
 @pytest.mark.timeout(60)
 def test_bus_feed_over_real_sockets(gl_ctx: Any, ipc_dir: Path) -> None:
     """A publisher bound on ipc, the renderer's latest-per-subject subscriber connected to it:
@@ -217,6 +251,22 @@ def test_bus_feed_over_real_sockets(gl_ctx: Any, ipc_dir: Path) -> None:
         assert r.subjects["walker"].skeleton_id == taller.content_id()
         stats = r.stats()
         assert stats["bus"]["rejected"] == 0 and stats["rejected_frames"] == 0
+        # One subject's NaN pose is refused (the values of all subjects are checked at once in
+        # the drain); the others' poses in the same drain still arrive.
+        pub.publish_skeleton("bad", walk.skeleton)
+        nan_pose = walk.rotations[0].copy()
+        nan_pose[3] = np.nan
+        before = r.subjects["walker"].track.received
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and not (
+            r.rejected_frames >= 3 and r.subjects["walker"].track.received >= before + 3
+        ):
+            pub.publish_frame("bad", nan_pose)
+            pub.publish_frame("walker", walk.rotations[0])
+            time.sleep(0.005)
+            feed.pump(r)
+        assert r.rejected_frames >= 3 and r.subjects["walker"].track.received >= before + 3
+        assert r.subjects["bad"].track.received == 0
     finally:
         t.release()
         r.close()

@@ -331,6 +331,7 @@ class Renderer:
         received_ns: int | None = None,
         source: int = 0,
         skeleton_id: str | None = None,
+        checked: bool = False,
     ) -> bool:
         """Add a pose of ``subject``.
 
@@ -345,6 +346,8 @@ class Renderer:
             received_ns: receive time on ``clock`` (default: now).
             source: the source's instance id.
             skeleton_id: the skeleton the pose follows, if known; a mismatch refuses it.
+            checked: the caller has checked the values already (:func:`poses_valid`, as
+                :class:`BusFeed` does for all subjects at once); shapes are checked anyway.
 
         Returns:
             False (and counts it) if the subject has no skeleton, the skeleton id differs, the
@@ -368,18 +371,8 @@ class Renderer:
         # draw nothing or a stretched body, so such a pose is refused (and said once). The
         # comparison is False for NaN, so one test per joint catches NaN and inf as well; the
         # renderer pushes every subject every frame, so this is kept to a few numpy calls.
-        err = np.abs(np.einsum("ij,ij->i", rot, rot) - 1.0)
-        ok = bool(err.max() < _NORM_TOLERANCE)
-        if ok and root is not None:
-            r = root if type(root) is np.ndarray else np.asarray(root, dtype=np.float64)
-            ok = math.isfinite(float(r.dot(r)))
-        if ok and translations is not None:
-            ok = bool(np.isfinite(translations).all())
-        if not ok:
-            self.rejected_frames += 1
-            if not s.warned:
-                s.warned = True
-                log.warning("%r: refused a frame with non-unit or non-finite values", subject)
+        if not checked and not poses_valid([(rot, root, translations)])[0]:
+            self.refuse_values(subject)
             return False
         now = self.clock()
         sample = PoseSample(
@@ -397,6 +390,14 @@ class Renderer:
         if s.stale:
             self._set_stale(s, False)
         return True
+
+    def refuse_values(self, subject: str) -> None:
+        """Count a pose of ``subject`` refused for its values (said once per subject)."""
+        self.rejected_frames += 1
+        s = self.subjects.get(subject)
+        if s is not None and not s.warned:
+            s.warned = True
+            log.warning("%r: refused a frame with non-unit or non-finite values", subject)
 
     def set_markerset(
         self,
@@ -962,6 +963,45 @@ def _now(clock: str) -> int:
     return time.time_ns() if clock == "realtime" else time.monotonic_ns()
 
 
+def poses_valid(
+    poses: Sequence[tuple[ArrayLike, ArrayLike | None, ArrayLike | None]],
+) -> list[bool]:
+    """Whether each pose's values may be drawn, all poses checked at once.
+
+    The bus checks shapes, not values: a NaN or a quaternion far from unit length would draw
+    nothing or a stretched body. A rotation passes when its squared norm is within
+    ``_NORM_TOLERANCE`` of 1 (the comparison is False for NaN, so NaN and inf fail too); the
+    root and any translations must be finite. The renderer checks every subject every frame,
+    so the check is a dozen numpy calls for all subjects rather than a few per subject.
+
+    Args:
+        poses: per pose ``(rotations, root, translations)``: (J_i, 4) w, x, y, z; (3,) or
+            None; (J_i, 3) or None (any float dtype).
+
+    Returns:
+        One bool per pose.
+    """
+    if not poses:
+        return []
+    rots = [np.asarray(p[0]) for p in poses]
+    flat = np.concatenate(rots) if len(rots) > 1 else rots[0]
+    err = np.abs(np.einsum("ij,ij->i", flat, flat) - 1.0)
+    if not len(err):
+        return [False] * len(poses)
+    starts = np.cumsum([0] + [len(r) for r in rots[:-1]])
+    ok = np.maximum.reduceat(err, starts) < _NORM_TOLERANCE
+    out: list[bool] = ok.tolist()
+    for k, (_, root, translations) in enumerate(poses):
+        if not out[k]:
+            continue
+        if root is not None:
+            r = np.asarray(root, dtype=np.float64)
+            out[k] = math.isfinite(float(r.dot(r)))
+        if out[k] and translations is not None:
+            out[k] = bool(np.isfinite(translations).all())
+    return out
+
+
 class BusFeed:
     """Feeds a :class:`Renderer` from a bus subscriber that keeps the latest frame per subject.
 
@@ -1023,7 +1063,12 @@ class BusFeed:
             )
         for name, ms in up.markersets.items():
             renderer.set_markerset(name, ms.labels, units=ms.units, label_set_id=ms.label_set_id)
-        for name, f in up.frames.items():
+        frames = up.frames
+        valid = poses_valid([(f.rotations, f.root, f.translations) for f in frames.values()])
+        for (name, f), good in zip(frames.items(), valid, strict=True):
+            if not good:
+                renderer.refuse_values(name)
+                continue
             ok = self._push(renderer, name, f)
             if not ok:
                 # A frame of a skeleton the renderer has not seen (a change raced the poll).
@@ -1068,6 +1113,7 @@ class BusFeed:
             received_ns=f.received_ns or None,
             source=f.source,
             skeleton_id=f.skeleton_id,
+            checked=True,  # pump checked every subject's values at once
         )
 
     def close(self) -> None:
