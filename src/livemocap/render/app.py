@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 import queue
 import threading
 import time
@@ -988,15 +987,20 @@ def poses_valid(
     err = np.abs(np.einsum("ij,ij->i", flat, flat) - 1.0)
     if not len(err):
         return [False] * len(poses)
-    starts = np.cumsum([0] + [len(r) for r in rots[:-1]])
+    starts = [0]
+    for r in rots[:-1]:
+        starts.append(starts[-1] + len(r))
     ok = np.maximum.reduceat(err, starts) < _NORM_TOLERANCE
+    roots = [p[1] for p in poses]
+    if all(r is not None for r in roots):
+        # One test for every root (a bus frame always has one).
+        ok &= np.isfinite(np.concatenate(roots).reshape(-1, 3)).all(axis=1)  # type: ignore[arg-type]
+    else:
+        for k, root in enumerate(roots):
+            if root is not None and not np.isfinite(root).all():
+                ok[k] = False
     out: list[bool] = ok.tolist()
-    for k, (_, root, translations) in enumerate(poses):
-        if not out[k]:
-            continue
-        if root is not None:
-            r = np.asarray(root, dtype=np.float64)
-            out[k] = math.isfinite(float(r.dot(r)))
+    for k, (_, _, translations) in enumerate(poses):
         if out[k] and translations is not None:
             out[k] = bool(np.isfinite(translations).all())
     return out
