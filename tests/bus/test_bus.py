@@ -486,8 +486,10 @@ def test_named_conflated_subjects_report_no_false_gaps_before_their_skeleton(
 def test_a_stale_subjects_stream_makes_room_for_a_new_one(
     ipc_dir: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """With the socket budget full, a new subject's stream takes the socket of a stale one; the
-    stale one, back again, gets the main socket (the budget is full of live streams)."""
+    """With the socket budget full, a live subject's new stream takes the socket of the one
+    stale longest, whose messages then come on the main socket (so they still arrive, even
+    from a publisher that never repeats its skeleton); a stream on the main socket gets a
+    socket of its own again at a later skeleton, once one is free."""
     import livemocap.bus.subscriber as subscriber_module
 
     monkeypatch.setattr(subscriber_module, "_MAX_CONFLATED", 1)
@@ -499,43 +501,68 @@ def test_a_stale_subjects_stream_makes_room_for_a_new_one(
     sid = sk.content_id()
     seqs = {"a": itertools.count(), "b": itertools.count()}
 
-    def send(name: str) -> None:
+    def send(name: str, skeleton: bool = True) -> None:
         q, root = pose(2, 0, 8)
         t = time.time_ns()
-        pub.send(P.encode(P.SkeletonMessage(name, sk, sid, source=5)))
+        if skeleton:
+            pub.send(P.encode(P.SkeletonMessage(name, sk, sid, source=5)))
         seq = next(seqs[name])
         pub.send(P.encode_frame(name, sid, source=5, seq=seq, capture_ns=t, publish_ns=t,
                                 clock="realtime", root=root, rotations=q))  # fmt: skip
 
-    def until(sub: LatestSubscriber, names: list[str], cond, seconds: float = 10) -> bool:  # type: ignore[no-untyped-def]
+    def until(sub: LatestSubscriber, step, cond, seconds: float = 10) -> bool:  # type: ignore[no-untyped-def]
         deadline = time.monotonic() + seconds
         while time.monotonic() < deadline:
-            for name in names:
-                send(name)
+            step()
             sub.poll(timeout=0.02)
             if cond():
                 return True
         return False
 
+    def stale(sub: LatestSubscriber, name: str, step=lambda: None) -> bool:  # type: ignore[no-untyped-def]
+        return until(sub, step, lambda: sub.subject(name).stale)  # type: ignore[union-attr]
+
     try:
-        with LatestSubscriber(ep, conflate=True, stale_after=0.3) as sub:
+        with LatestSubscriber(ep, conflate=True, stale_after=1.0) as sub:
             a = lambda: sub.subject("a")  # noqa: E731
             b = lambda: sub.subject("b")  # noqa: E731
-            assert until(sub, ["a"], lambda: a() is not None and a().frames > 3)  # type: ignore[union-attr]
+            assert until(sub, lambda: send("a"), lambda: a() is not None and a().frames > 3)  # type: ignore[union-attr]
             assert list(sub._streams) == [b"lm/frame/a/"] and sub.conflated_streams == 1
-            deadline = time.monotonic() + 5
-            while time.monotonic() < deadline and not a().stale:  # type: ignore[union-attr]
-                sub.poll(timeout=0.05)
-            assert a().stale  # type: ignore[union-attr]
-            assert until(sub, ["b"], lambda: b() is not None and b().frames > 3)  # type: ignore[union-attr]
+            assert stale(sub, "a")
+            assert until(sub, lambda: send("b"), lambda: b() is not None and b().frames > 3)  # type: ignore[union-attr]
             assert sub._streams.get(b"lm/frame/b/") is not None  # a's socket went to b
-            assert b"lm/frame/a/" not in sub._streams and sub.conflated_streams == 1
+            assert sub._streams[b"lm/frame/a/"] is None and sub.conflated_streams == 1
+            # a resumes without repeating its skeleton: its frames come on the main socket.
             before = a().frames  # type: ignore[union-attr]
-            assert until(sub, ["a", "b"], lambda: a().frames > before + 3)  # type: ignore[union-attr]
-            assert sub._streams[b"lm/frame/a/"] is None  # back, on the main socket
-            # (frames a published before its new subscription reached the publisher are
-            # rightly reported missing there: nobody asked for them)
+
+            def both() -> None:
+                send("a", skeleton=False)
+                send("b")
+
+            assert until(sub, both, lambda: a().frames > before + 3)  # type: ignore[union-attr]
+            assert not a().stale and sub._streams[b"lm/frame/a/"] is None  # type: ignore[union-attr]
+            # b goes quiet; a's next skeleton takes the stale b's socket back.
+            assert stale(sub, "b", lambda: send("a", skeleton=False))
+            assert until(sub, lambda: send("a"), lambda: sub._streams[b"lm/frame/a/"] is not None)
+            assert sub._streams[b"lm/frame/b/"] is None and sub.conflated_streams == 1
+            before = a().frames  # type: ignore[union-attr]
+            assert until(sub, lambda: send("a", skeleton=False), lambda: a().frames > before + 3)  # type: ignore[union-attr]
             assert sub.stats.rejected_total == 0
     finally:
         pub.close(0)
         ctx.term()
+
+
+@pytest.mark.timeout(30)
+@pytest.mark.parametrize("role", ["subscriber", "conflated", "publisher"])
+def test_an_endpoint_that_cannot_be_used_is_an_error_not_a_hang(role: str) -> None:
+    """An ipc path past the 107-byte limit: connect/bind fails inside open_socket, which must
+    close the connection monitor it had already made (the context's term() waits for it)."""
+    from livemocap.errors import BusError
+
+    ep = "ipc:///tmp/" + "x" * 200
+    with pytest.raises(BusError, match="cannot"):
+        if role == "publisher":
+            Publisher(ep, bind=True)
+        else:
+            LatestSubscriber(ep, conflate=role == "conflated")

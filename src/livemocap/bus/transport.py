@@ -69,6 +69,7 @@ def open_socket(
         raise BusError("no endpoint given")
     parsed = [check_endpoint(e, bind=bind, security=security) for e in endpoints]
     sock = context.socket(socket_type)
+    monitor: ConnectionMonitor | None = None
     try:
         sock.linger = linger_ms
         sock.sndhwm = sndhwm
@@ -97,6 +98,9 @@ def open_socket(
             except zmq.ZMQError as exc:
                 raise BusError(f"cannot {'bind' if bind else 'connect'} {ep}: {exc}") from None
     except BaseException:
+        # The monitor's own socket too: the context's term() would wait for it for ever.
+        if monitor is not None:
+            monitor.close()
         sock.close(0)
         raise
     return sock, actual, monitor
