@@ -73,6 +73,7 @@ _KNOWN_SKELETONS = 64  # recent skeletons remembered by id, for frames still in 
 _PENDING_SUBJECTS = 64  # streams that may hold frames waiting for their skeleton at once
 _MAX_CONFLATED = 32  # conflated streams with sockets of their own; further ones share the main
 _MAX_RATE_SKIP = 1000  # skipped numbers one conflated message may add to its subject's rate
+_ABSENT = object()
 
 
 @dataclass(slots=True, frozen=True)
@@ -275,6 +276,8 @@ class _Subscriber:
         self._streams: dict[bytes, tuple[zmq.Socket[Any], ConnectionMonitor] | None] = {}
         self._stream_items: list[tuple[Any, int]] = []
         self._stream_monitors: list[ConnectionMonitor] = []
+        self._unopenable: set[bytes] = set()  # streams whose socket could not be opened
+        self._dropped_before = 0  # dropped connections of stream sockets since closed
         self._stream_kinds: tuple[str, ...] = ()
         eps = [endpoints] if isinstance(endpoints, str) else list(endpoints)
         self._rejects = RejectLog(log, f"subscriber {','.join(eps)}")
@@ -330,12 +333,22 @@ class _Subscriber:
         return subscriptions(rest, subjects) if rest else []
 
     def _open_stream(self, prefix: bytes) -> bool:
-        """Give one frame or markers stream its own ZMQ_CONFLATE socket (once); returns
-        whether it has one (False: past the budget, it comes on the main socket)."""
-        if prefix in self._streams:
-            return self._streams[prefix] is not None
-        if len(self._stream_items) >= _MAX_CONFLATED:
-            self._evict_stale_stream()
+        """Give one frame or markers stream its own ZMQ_CONFLATE socket; returns whether it has
+        one. False: it comes on the main socket, unconflated (past the budget, none could be
+        opened, or it gave its socket up while stale); it gets one of its own again at a later
+        skeleton or marker set, once there is room."""
+        entry = self._streams.get(prefix, _ABSENT)
+        if entry is not _ABSENT and entry is not None:
+            return True
+        shared = entry is None  # on the main socket now
+        if shared and prefix in self._unopenable:
+            return False
+        _, subject, _ = split_topic(prefix)
+        st = self._subjects.get(subject)
+        if len(self._stream_items) >= _MAX_CONFLATED and (st is None or not st.stale):
+            # Only a live subject takes a socket from a stale one: stale subjects that go on
+            # announcing their skeletons would otherwise swap sockets at every announcement.
+            self._evict_stale_stream(exclude=subject)
         sock = None
         if len(self._stream_items) < _MAX_CONFLATED:
             try:
@@ -355,42 +368,55 @@ class _Subscriber:
             except (LivemocapError, zmq.ZMQError) as exc:
                 # Out of file descriptors, say: the stream still arrives, unconflated.
                 log.warning("no socket of its own for %r (%s): it shares the main one", prefix, exc)
+                self._unopenable.add(prefix)
                 if sock is not None:
                     monitor.close()
                     sock.close(0)
                 sock = None
         if sock is None:
-            # Past the socket budget (or none could be opened): the main socket, unconflated.
-            self._streams[prefix] = None
-            self._sock.setsockopt(zmq.SUBSCRIBE, prefix)
+            if not shared:
+                self._streams[prefix] = None
+                self._sock.setsockopt(zmq.SUBSCRIBE, prefix)
             return False
+        if shared:
+            # Moved off the main socket (a message or two may come on both meanwhile).
+            self._sock.setsockopt(zmq.UNSUBSCRIBE, prefix)
         self._streams[prefix] = (sock, monitor)
         self._stream_items.append((sock, zmq.POLLIN))
         self._stream_monitors.append(monitor)
         return True
 
-    def _evict_stale_stream(self) -> None:
-        """Close the socket of one stream whose subject is stale, to make room for a new one: a
-        long-running renderer sees subjects come and go. The stream opens again when its
-        skeleton or marker set comes back (publishers repeat them every second or so)."""
+    def _evict_stale_stream(self, exclude: str) -> None:
+        """Move the stream of the subject stale the longest (not ``exclude``) to the main
+        socket, to make room for a live one: a long-running renderer sees subjects come and go.
+        Its messages still arrive, unconflated; it gets a socket of its own again later."""
+        victim: tuple[int, bytes, SubjectState] | None = None
         for prefix, entry in self._streams.items():
             if entry is None:
                 continue
-            kind, subject, _ = split_topic(prefix)
+            _, subject, _ = split_topic(prefix)
             st = self._subjects.get(subject)
-            if st is None or not st.stale:
+            if st is None or not st.stale or subject == exclude:
                 continue
-            sock, monitor = entry
-            del self._streams[prefix]
-            monitor.close()
-            sock.close(0)
-            self._stream_items = [item for item in self._stream_items if item[0] is not sock]
-            self._stream_monitors = [m for m in self._stream_monitors if m is not monitor]
-            if kind == "frame":
-                st._frames_conflated = False
-            else:
-                st._markers_conflated = False
+            if victim is None or st.last_received_ns < victim[0]:
+                victim = (st.last_received_ns, prefix, st)
+        if victim is None:
             return
+        _, prefix, st = victim
+        entry = self._streams[prefix]
+        assert entry is not None
+        sock, monitor = entry
+        self._dropped_before += monitor.dropped  # "so far" counts keep what this one saw
+        monitor.close()
+        sock.close(0)
+        self._stream_items = [item for item in self._stream_items if item[0] is not sock]
+        self._stream_monitors = [m for m in self._stream_monitors if m is not monitor]
+        self._streams[prefix] = None
+        self._sock.setsockopt(zmq.SUBSCRIBE, prefix)
+        if prefix.startswith(b"lm/frame/"):
+            st._frames_conflated = False
+        else:
+            st._markers_conflated = False
 
     def _close_streams(self) -> None:
         for entry in self._streams.values():
@@ -488,8 +514,10 @@ class _Subscriber:
             self._monitor.poll()
             self.stats.connected = self._monitor.ready
             self.stats.disconnects = self._monitor.disconnects
-            self.stats.dropped_connections = self._monitor.dropped + sum(
-                m.dropped for m in self._stream_monitors
+            self.stats.dropped_connections = (
+                self._monitor.dropped
+                + self._dropped_before
+                + sum(m.dropped for m in self._stream_monitors)
             )
             self.stats.handshake_failures = self._monitor.handshake_failures
             for m in self._stream_monitors:
