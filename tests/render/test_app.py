@@ -179,7 +179,9 @@ def test_poses_valid_matches_a_pose_by_pose_check(rng: np.random.Generator) -> N
     (squared), finite roots and translations, any mix of joint counts."""
     from livemocap.render.app import poses_valid
 
-    def alone(rot: np.ndarray, root: np.ndarray | None, trans: np.ndarray | None) -> bool:
+    def alone(rot: np.ndarray, root: Any, trans: np.ndarray | None) -> bool:
+        if len(rot) == 0:
+            return False  # nothing to draw
         n = (rot.astype(np.float64) ** 2).sum(axis=1)
         ok = bool(np.all(np.abs(n - 1.0) < 2e-3))
         ok = ok and (root is None or bool(np.isfinite(root).all()))
@@ -188,20 +190,22 @@ def test_poses_valid_matches_a_pose_by_pose_check(rng: np.random.Generator) -> N
     for trial in range(200):
         poses = []
         for _ in range(int(rng.integers(1, 9))):
-            j = int(rng.integers(1, 60))
+            j = int(rng.integers(0, 60)) if rng.random() < 0.1 else int(rng.integers(1, 60))
             rot = quat.normalize(rng.normal(size=(j, 4))).astype(np.float32)
             what = rng.integers(0, 8)
-            if what == 1:
+            if what == 1 and j:
                 rot[rng.integers(0, j)] *= np.float32(1.0 + rng.uniform(0.0, 3e-3))
-            elif what == 2:
+            elif what == 2 and j:
                 rot[rng.integers(0, j), rng.integers(0, 4)] = np.nan
-            elif what == 3:
+            elif what == 3 and j:
                 rot[rng.integers(0, j), 0] = np.inf
-            root = rng.normal(size=3) if rng.random() < 0.8 else None
+            root: Any = rng.normal(size=3) if rng.random() < 0.8 else None
             if root is not None and what == 4:
                 root[1] = np.nan
+            if root is not None and what == 6:
+                root = root.reshape(1, 3) if rng.random() < 0.5 else root.tolist()
             trans = rng.normal(size=(j, 3)) if rng.random() < 0.3 else None
-            if trans is not None and what == 5:
+            if trans is not None and what == 5 and j:
                 trans[0, 2] = np.inf
             poses.append((rot, root, trans))
         assert poses_valid(poses) == [alone(*p) for p in poses], trial

@@ -978,28 +978,31 @@ def poses_valid(
             None; (J_i, 3) or None (any float dtype).
 
     Returns:
-        One bool per pose.
+        One bool per pose (False for a pose without joints).
     """
     if not poses:
         return []
     rots = [np.asarray(p[0]) for p in poses]
-    flat = np.concatenate(rots) if len(rots) > 1 else rots[0]
-    err = np.abs(np.einsum("ij,ij->i", flat, flat) - 1.0)
-    if not len(err):
-        return [False] * len(poses)
-    starts = [0]
-    for r in rots[:-1]:
-        starts.append(starts[-1] + len(r))
-    ok = np.maximum.reduceat(err, starts) < _NORM_TOLERANCE
+    out = [len(r) > 0 for r in rots]  # a pose without joints has nothing to draw
+    full = [r for r, keep in zip(rots, out, strict=True) if keep]
+    if full:
+        flat = np.concatenate(full) if len(full) > 1 else full[0]
+        err = np.abs(np.einsum("ij,ij->i", flat, flat) - 1.0)
+        starts = [0]
+        for r in full[:-1]:
+            starts.append(starts[-1] + len(r))
+        norms_ok = iter((np.maximum.reduceat(err, starts) < _NORM_TOLERANCE).tolist())
+        out = [keep and next(norms_ok) for keep in out]
     roots = [p[1] for p in poses]
-    if all(r is not None for r in roots):
+    if all(type(r) is np.ndarray and r.shape == (3,) for r in roots):
         # One test for every root (a bus frame always has one).
-        ok &= np.isfinite(np.concatenate(roots).reshape(-1, 3)).all(axis=1)  # type: ignore[arg-type]
+        stacked: NDArray[Any] = np.concatenate(roots).reshape(-1, 3)  # type: ignore[arg-type]
+        finite: list[bool] = np.isfinite(stacked).all(axis=1).tolist()
+        out = [o and f for o, f in zip(out, finite, strict=True)]
     else:
-        for k, root in enumerate(roots):
-            if root is not None and not np.isfinite(root).all():
-                ok[k] = False
-    out: list[bool] = ok.tolist()
+        out = [
+            o and (r is None or bool(np.isfinite(r).all())) for o, r in zip(out, roots, strict=True)
+        ]
     for k, (_, _, translations) in enumerate(poses):
         if out[k] and translations is not None:
             out[k] = bool(np.isfinite(translations).all())
