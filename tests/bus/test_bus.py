@@ -356,45 +356,63 @@ def test_conflated_named_subjects_and_the_socket_budget(
         assert sub.stats.rejected_total == 0 and sub.stats.missing == 0
 
 
+class _RawPub:
+    """A bare ZeroMQ PUB bound on ``ep`` sending hand-encoded messages of one 8-node skeleton
+    (source 5, seq counted per subject): for tests that must control every message."""
+
+    def __init__(self, ep: str) -> None:
+        self.ctx: zmq.Context = zmq.Context()
+        self.sock = self.ctx.socket(zmq.PUB)
+        self.sock.bind(ep)
+        self.sk = make_skeleton(8, seed=2)
+        self.sid = self.sk.content_id()
+        self.seqs: dict[str, itertools.count[int]] = {}
+
+    def send(self, subject: str, *, skeleton: bool = True, seq: int | None = None) -> None:
+        """The skeleton (unless not wanted), then a frame numbered ``seq`` or the next."""
+        if skeleton:
+            self.sock.send(P.encode(P.SkeletonMessage(subject, self.sk, self.sid, source=5)))
+        if seq is None:
+            seq = next(self.seqs.setdefault(subject, itertools.count()))
+        q, root = pose(2, seq, 8)
+        t = time.time_ns()
+        frame = P.encode_frame(subject, self.sid, source=5, seq=seq, capture_ns=t, publish_ns=t,
+                               clock="realtime", root=root, rotations=q)  # fmt: skip
+        self.sock.send(frame)
+
+    def close(self) -> None:
+        self.sock.close(0)
+        self.ctx.term()
+
+
+def _until(sub: LatestSubscriber, step, cond, seconds: float = 10) -> bool:  # type: ignore[no-untyped-def]
+    """Call ``step`` and poll until ``cond()`` holds; False after ``seconds``."""
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        step()
+        sub.poll(timeout=0.02)
+        if cond():
+            return True
+    return False
+
+
 def test_a_conflated_stream_dropped_by_an_oversized_frame_reconnects(ipc_dir: Path) -> None:
     """libzmq closes a connection on a frame over ZMQ_MAXMSGSIZE and does not reconnect it; a
     conflated stream's own monitor connects it again, and the stream's frames resume."""
     ep = f"ipc://{ipc_dir}/raw"
-    ctx: zmq.Context = zmq.Context()
-    pub = ctx.socket(zmq.PUB)
-    pub.bind(ep)
-    sk = make_skeleton(8, seed=2)
-    sid = sk.content_id()
-    seq = itertools.count()
-
-    def frame() -> bytes:
-        q, root = pose(2, 0, 8)
-        t = time.time_ns()
-        return P.encode_frame("alice", sid, source=5, seq=next(seq), capture_ns=t,
-                              publish_ns=t, clock="realtime", root=root, rotations=q)  # fmt: skip
-
-    def until(sub: LatestSubscriber, cond, seconds: float) -> bool:  # type: ignore[no-untyped-def]
-        deadline = time.monotonic() + seconds
-        while time.monotonic() < deadline:
-            pub.send(P.encode(P.SkeletonMessage("alice", sk, sid, source=5)))
-            pub.send(frame())
-            sub.poll(timeout=0.02)
-            if cond():
-                return True
-        return False
-
+    pub = _RawPub(ep)
     try:
         with LatestSubscriber(ep, conflate=True) as sub:
             st = lambda: sub.subject("alice")  # noqa: E731
-            assert until(sub, lambda: st() is not None and st().frames > 3, 10)  # type: ignore[union-attr]
-            pub.send(b"lm/frame/alice/" + bytes(P.SOCKET_MAX_MESSAGE_BYTES + 16))
-            assert until(sub, lambda: sub.stats.dropped_connections == 1, 10)
+            step = lambda: pub.send("alice")  # noqa: E731
+            assert _until(sub, step, lambda: st() is not None and st().frames > 3)  # type: ignore[union-attr]
+            pub.sock.send(b"lm/frame/alice/" + bytes(P.SOCKET_MAX_MESSAGE_BYTES + 16))
+            assert _until(sub, step, lambda: sub.stats.dropped_connections == 1)
             before = st().frames  # type: ignore[union-attr]
-            assert until(sub, lambda: st().frames > before + 3, 10)  # type: ignore[union-attr]
+            assert _until(sub, step, lambda: st().frames > before + 3)  # type: ignore[union-attr]
             assert sub.stats.rejected_total == 0
     finally:
-        pub.close(0)
-        ctx.term()
+        pub.close()
 
 
 def test_a_stream_socket_that_cannot_open_falls_back_to_the_main_socket(
@@ -446,41 +464,27 @@ def test_named_conflated_subjects_report_no_false_gaps_before_their_skeleton(
     """A named subject's stream is conflated from the start: numbers libzmq skipped before the
     skeleton came are superseded, not missing."""
     ep = f"ipc://{ipc_dir}/raw"
-    ctx: zmq.Context = zmq.Context()
-    pub = ctx.socket(zmq.PUB)
-    pub.bind(ep)
-    sk = make_skeleton(8, seed=2)
-    sid = sk.content_id()
-
-    def frame(seq: int) -> bytes:
-        q, root = pose(2, seq, 8)
-        t = time.time_ns()
-        return P.encode_frame("alice", sid, source=5, seq=seq, capture_ns=t, publish_ns=t,
-                              clock="realtime", root=root, rotations=q)  # fmt: skip
-
+    pub = _RawPub(ep)
     try:
         with LatestSubscriber(ep, subjects=["alice"], conflate=True) as sub:
-            deadline = time.monotonic() + 10
-            while time.monotonic() < deadline and sub.subject("alice") is None:
-                pub.send(frame(0))  # the stream's subscription has arrived once one is read
-                sub.poll(timeout=0.02)
-            assert sub.subject("alice") is not None
+            # The stream's subscription has arrived once a frame is read (held: no skeleton).
+            step = lambda: pub.send("alice", skeleton=False, seq=0)  # noqa: E731
+            assert _until(sub, step, lambda: sub.subject("alice") is not None)
             first = sub.stats.superseded
             for seq in range(1, 11):
-                pub.send(frame(seq))
+                pub.send("alice", skeleton=False, seq=seq)
             time.sleep(0.1)
             sub.poll()
             assert sub.stats.missing == 0 and sub.stats.gaps == 0
             # Only 10 of 1..10 was left to read (9 skipped), and it replaced the held frame 0.
             assert sub.stats.superseded - first == 10
-            pub.send(P.encode(P.SkeletonMessage("alice", sk, sid, source=5)))
+            pub.sock.send(P.encode(P.SkeletonMessage("alice", pub.sk, pub.sid, source=5)))
             deadline = time.monotonic() + 10
             while time.monotonic() < deadline and not sub.poll(timeout=0.02).frames:
                 pass
             assert sub.latest_frame("alice").seq == 10  # type: ignore[union-attr]
     finally:
-        pub.close(0)
-        ctx.term()
+        pub.close()
 
 
 def test_a_stale_subjects_stream_makes_room_for_a_new_one(
@@ -494,63 +498,43 @@ def test_a_stale_subjects_stream_makes_room_for_a_new_one(
 
     monkeypatch.setattr(subscriber_module, "_MAX_CONFLATED", 1)
     ep = f"ipc://{ipc_dir}/raw"
-    ctx: zmq.Context = zmq.Context()
-    pub = ctx.socket(zmq.PUB)
-    pub.bind(ep)
-    sk = make_skeleton(8, seed=2)
-    sid = sk.content_id()
-    seqs = {"a": itertools.count(), "b": itertools.count()}
-
-    def send(name: str, skeleton: bool = True) -> None:
-        q, root = pose(2, 0, 8)
-        t = time.time_ns()
-        if skeleton:
-            pub.send(P.encode(P.SkeletonMessage(name, sk, sid, source=5)))
-        seq = next(seqs[name])
-        pub.send(P.encode_frame(name, sid, source=5, seq=seq, capture_ns=t, publish_ns=t,
-                                clock="realtime", root=root, rotations=q))  # fmt: skip
-
-    def until(sub: LatestSubscriber, step, cond, seconds: float = 10) -> bool:  # type: ignore[no-untyped-def]
-        deadline = time.monotonic() + seconds
-        while time.monotonic() < deadline:
-            step()
-            sub.poll(timeout=0.02)
-            if cond():
-                return True
-        return False
-
-    def stale(sub: LatestSubscriber, name: str, step=lambda: None) -> bool:  # type: ignore[no-untyped-def]
-        return until(sub, step, lambda: sub.subject(name).stale)  # type: ignore[union-attr]
-
+    pub = _RawPub(ep)
     try:
         with LatestSubscriber(ep, conflate=True, stale_after=1.0) as sub:
             a = lambda: sub.subject("a")  # noqa: E731
             b = lambda: sub.subject("b")  # noqa: E731
-            assert until(sub, lambda: send("a"), lambda: a() is not None and a().frames > 3)  # type: ignore[union-attr]
+            a_only = lambda: pub.send("a", skeleton=False)  # noqa: E731
+            stale = lambda name, step=lambda: None: _until(  # noqa: E731
+                sub,
+                step,
+                lambda: sub.subject(name).stale,  # type: ignore[union-attr]
+            )
+            assert _until(sub, lambda: pub.send("a"), lambda: a() is not None and a().frames > 3)  # type: ignore[union-attr]
             assert list(sub._streams) == [b"lm/frame/a/"] and sub.conflated_streams == 1
-            assert stale(sub, "a")
-            assert until(sub, lambda: send("b"), lambda: b() is not None and b().frames > 3)  # type: ignore[union-attr]
+            assert stale("a")
+            assert _until(sub, lambda: pub.send("b"), lambda: b() is not None and b().frames > 3)  # type: ignore[union-attr]
             assert sub._streams.get(b"lm/frame/b/") is not None  # a's socket went to b
             assert sub._streams[b"lm/frame/a/"] is None and sub.conflated_streams == 1
             # a resumes without repeating its skeleton: its frames come on the main socket.
             before = a().frames  # type: ignore[union-attr]
 
             def both() -> None:
-                send("a", skeleton=False)
-                send("b")
+                a_only()
+                pub.send("b")
 
-            assert until(sub, both, lambda: a().frames > before + 3)  # type: ignore[union-attr]
+            assert _until(sub, both, lambda: a().frames > before + 3)  # type: ignore[union-attr]
             assert not a().stale and sub._streams[b"lm/frame/a/"] is None  # type: ignore[union-attr]
             # b goes quiet; a's next skeleton takes the stale b's socket back.
-            assert stale(sub, "b", lambda: send("a", skeleton=False))
-            assert until(sub, lambda: send("a"), lambda: sub._streams[b"lm/frame/a/"] is not None)
+            assert stale("b", a_only)
+            assert _until(
+                sub, lambda: pub.send("a"), lambda: sub._streams[b"lm/frame/a/"] is not None
+            )
             assert sub._streams[b"lm/frame/b/"] is None and sub.conflated_streams == 1
             before = a().frames  # type: ignore[union-attr]
-            assert until(sub, lambda: send("a", skeleton=False), lambda: a().frames > before + 3)  # type: ignore[union-attr]
+            assert _until(sub, a_only, lambda: a().frames > before + 3)  # type: ignore[union-attr]
             assert sub.stats.rejected_total == 0
     finally:
-        pub.close(0)
-        ctx.term()
+        pub.close()
 
 
 @pytest.mark.timeout(30)
