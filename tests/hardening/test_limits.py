@@ -11,8 +11,10 @@ connects again. docs/reliability.md, "Resource limits", has the table.
 
 from __future__ import annotations
 
+import contextlib
 import subprocess
 import time
+from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -80,6 +82,26 @@ def _connected(pub: Any, sub: LatestSubscriber, step: Any = None) -> None:
         sub.poll(timeout=0.02)
     time.sleep(0.05)
     sub.poll()
+
+
+@contextlib.contextmanager
+def _producer(
+    front: str, sub: LatestSubscriber, step: Any = None, *, sndhwm: int | None = None
+) -> Iterator[Any]:
+    """A raw PUB connected to ``front``, pinged until ``sub`` hears it (``step`` drives an
+    in-process broker meanwhile); closes it, its context and ``sub`` on the way out."""
+    ctx: zmq.Context[Any] = zmq.Context()
+    pub = ctx.socket(zmq.PUB)
+    if sndhwm is not None:
+        pub.sndhwm = sndhwm
+    pub.connect(front)
+    try:
+        _connected(pub, sub, step)
+        yield pub
+    finally:
+        pub.close(0)
+        ctx.term()
+        sub.close()
 
 
 def _pump(sub: LatestSubscriber, seconds: float) -> dict[str, Any]:
@@ -161,11 +183,7 @@ def test_message_size_over_the_limit_is_counted_per_message(tmp_path: Path) -> N
     cap = 64 * 1024
     with Broker(front, back, max_message_bytes=cap) as broker:
         sub = LatestSubscriber(back, limits=Limits(max_message_bytes=cap))
-        ctx: zmq.Context[Any] = zmq.Context()
-        pub = ctx.socket(zmq.PUB)
-        pub.connect(front)
-        try:
-            _connected(pub, sub, broker.step)
+        with _producer(front, sub, broker.step) as pub:
             # Invalid bodies, so the consumer counts each one it receives by why.
             pub.send(b"lm/frame/a/\xc1" + bytes(cap - 100))  # under the limit: msgpack
             for _ in range(3):  # over the limit, under the sockets' ceiling: size, each one
@@ -180,10 +198,6 @@ def test_message_size_over_the_limit_is_counted_per_message(tmp_path: Path) -> N
             # The broker's counting tap saw the four oversized frames too.
             assert broker.rejected == {"size": 4}
             assert sub.stats.dropped_connections == 0
-        finally:
-            pub.close(0)
-            ctx.term()
-            sub.close()
 
 
 def test_over_the_socket_ceiling_the_connection_is_counted_and_reconnected(
@@ -283,12 +297,7 @@ def test_a_lower_limit_drops_exactly_the_violations_at_broker_and_consumer(
     broker = BrokerProcess(front, back, *LOW_FLAGS)  # the flags reach the broker process
     with running(broker):
         sub = LatestSubscriber(back, limits=LOW)
-        ctx: zmq.Context[Any] = zmq.Context()
-        pub = ctx.socket(zmq.PUB)
-        pub.sndhwm = 0
-        pub.connect(front)
-        try:
-            _connected(pub, sub)
+        with _producer(front, sub, sndhwm=0) as pub:
             sk8 = make_skeleton(8, seed=1)
             sid = sk8.content_id()
             pub.send(_skeleton_message("good", 8))
@@ -330,10 +339,6 @@ def test_a_lower_limit_drops_exactly_the_violations_at_broker_and_consumer(
             }, stats.rejected
             cached = {(t.kind, t.subject) for t in stats.topics}
             assert ("skeleton", "nine") not in cached and ("skeleton", "s5") in cached
-        finally:
-            pub.close(0)
-            ctx.term()
-            sub.close()
 
 
 def test_cli_refuses_a_limit_above_the_ceiling(tmp_path: Path) -> None:
@@ -384,11 +389,7 @@ def test_serve_applies_the_config_limits_to_its_broker(tmp_path: Path) -> None:
         wait_listening(front, 30)
         wait_listening(back, 30)
         sub = LatestSubscriber(back)
-        ctx: zmq.Context[Any] = zmq.Context()
-        pub = ctx.socket(zmq.PUB)
-        pub.connect(front)
-        try:
-            _connected(pub, sub)
+        with _producer(front, sub) as pub:
             pub.send(_skeleton_message("nine", 9))
             pub.send(_skeleton_message("ninechars", 4))
             pub.send(_skeleton_message("eight", 8))
@@ -404,10 +405,6 @@ def test_serve_applies_the_config_limits_to_its_broker(tmp_path: Path) -> None:
             assert stats.rejected == {"too-many-joints": 1, "subject-too-long": 1}
             # The consumer, with the protocol's limits, took all three.
             assert {s.subject for s in sub.subjects()} >= {"nine", "ninechars", "eight"}
-        finally:
-            pub.close(0)
-            ctx.term()
-            sub.close()
     finally:
         serve.terminate()
         serve.wait(30)
@@ -451,21 +448,16 @@ def test_record_flags_reach_the_recorders_subscriber(tmp_path: Path) -> None:
             stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
         )  # fmt: skip
         sub = LatestSubscriber(back)
-        ctx: zmq.Context[Any] = zmq.Context()
-        pub = ctx.socket(zmq.PUB)
-        pub.connect(front)
         try:
-            _connected(pub, sub)
-            time.sleep(1.5)  # the recorder's subscription is up (it starts slower)
-            sid = make_skeleton(8, seed=1).content_id()
-            for m in (_skeleton_message("good", 8), _skeleton_message("nine", 9),
-                      _skeleton_message("ninechars", 4), _frame("good", sid, 8, 0)):  # fmt: skip
-                pub.send(m)
-            time.sleep(1.0)
+            with _producer(front, sub) as pub:
+                time.sleep(1.5)  # the recorder's subscription is up (it starts slower)
+                sid = make_skeleton(8, seed=1).content_id()
+                sent = (_skeleton_message("good", 8), _skeleton_message("nine", 9),
+                        _skeleton_message("ninechars", 4), _frame("good", sid, 8, 0))  # fmt: skip
+                for m in sent:
+                    pub.send(m)
+                time.sleep(1.0)
         finally:
-            pub.close(0)
-            ctx.term()
-            sub.close()
             rec.terminate()
             _, err = rec.communicate(timeout=30)
     assert rec.returncode == 0, err
