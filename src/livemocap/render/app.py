@@ -354,11 +354,10 @@ class Renderer:
             included) or a translation not finite.
         """
         s = self.subjects.get(subject)
-        sk = None if s is None else s.skeleton
         rot = rotations if type(rotations) is np.ndarray else np.asarray(rotations)
         if (
             s is None
-            or sk is None
+            or s.skeleton is None
             or (skeleton_id is not None and skeleton_id != s.skeleton_id)
             or rot.shape != (s.n_joints, 4)
             or (translations is not None and np.shape(translations) != (s.n_joints, 3))
@@ -366,10 +365,7 @@ class Renderer:
         ):
             self.rejected_frames += 1
             return False
-        # The bus checks shapes, not values: a NaN or a quaternion far from unit length would
-        # draw nothing or a stretched body, so such a pose is refused (and said once). The
-        # comparison is False for NaN, so one test per joint catches NaN and inf as well; the
-        # renderer pushes every subject every frame, so this is kept to a few numpy calls.
+        # The bus checks shapes, not values (see poses_valid); a refusal is said once.
         if not checked and not poses_valid([(rot, root, translations)])[0]:
             self.refuse_values(subject)
             return False
