@@ -74,7 +74,6 @@ MIN_VISIBLE = 0.5  # markers seen in less of the calibration range are left out
 MIN_COVISIBLE = 10  # frames two markers must share for their distance deviation to count
 MAX_FRAMES = 300  # frames analysed at most (evenly spread over the calibration range)
 DEFAULT_MARKER_DIAMETER_MM = 14.0  # when the file states none (a common size for gait)
-HINGE_HALF_WIDTH_MM = 0.0  # half a hinge's width beyond the marker radius: unknown, see docs
 HINGE_PASSES = 4  # refit passes (a hinge's plane uses its child's far end)
 # Bilateral symmetry (``symmetric=True``): see :func:`mirror_planes` and :func:`_refit_joints`.
 MIRROR_MM = 20.0  # RMS distance from a reflected parent marker to its partner, at most
@@ -311,7 +310,7 @@ def fit_template_free(
         dev,
         2.0 * rigid,
         noise,
-        radius + HINGE_HALF_WIDTH_MM * mm,
+        radius,
         mirror_tol=MIRROR_MM * mm if symmetric else None,
     )
     for m in left:
