@@ -879,7 +879,8 @@ class LatestSubscriber(_Subscriber):
             ``ZMQ_CONFLATE``, so that libzmq keeps only the newest message of each and a poll
             decodes one message per stream, however fast the sources send (connecting only;
             ignored with ``bind``). The streams open when their skeleton or marker set arrives
-            (at once for named ``subjects``), up to 32; further ones share the main socket.
+            (at once for named ``subjects``), up to 32 (then a live subject's stream takes
+            the socket of the one stale longest, or shares the main socket).
             Skipped sequence numbers then count as ``superseded``, not as gaps, and still
             count towards ``rate_hz``. The main socket subscribes to the kinds by name, so
             bytes that are no livemocap message are not received (nor counted).
