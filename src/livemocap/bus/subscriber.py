@@ -278,6 +278,7 @@ class _Subscriber:
         self._stream_monitors: list[ConnectionMonitor] = []
         self._unopenable: set[bytes] = set()  # streams whose socket could not be opened
         self._dropped_before = 0  # dropped connections of stream sockets since closed
+        self._monitor_ticks = 0
         self._stream_kinds: tuple[str, ...] = ()
         eps = [endpoints] if isinstance(endpoints, str) else list(endpoints)
         self._rejects = RejectLog(log, f"subscriber {','.join(eps)}")
@@ -520,8 +521,12 @@ class _Subscriber:
                 + sum(m.dropped for m in self._stream_monitors)
             )
             self.stats.handshake_failures = self._monitor.handshake_failures
-            for m in self._stream_monitors:
-                m.poll()  # re-connects a stream connection libzmq dropped (an oversized frame)
+            self._monitor_ticks += 1
+            if self._monitor_ticks % 4 == 0:
+                # Every 0.2 s: a stream's monitor only re-connects a connection libzmq dropped
+                # (an oversized frame), which it does 0.3 s after the drop anyway.
+                for m in self._stream_monitors:
+                    m.poll()
         self._check_stale(now)
         return n
 
