@@ -218,3 +218,38 @@ def test_empty_palette() -> None:
 def test_unknown_up_axis() -> None:
     with pytest.raises(ValueError, match="up axis"):
         SkinPalette([SubjectFrame(chain(3), up_axis="x")])
+
+
+def test_pose_kinds_in_any_order_give_their_own_translations(rng: np.random.Generator) -> None:
+    """set_pose writes the rest offsets only when something else was there: a seeded sequence of
+    poses with translations, with a root only, with neither, and blends, in random order, each
+    gives exactly the FK of what it said (rest offsets below the root where it said none)."""
+    sk = chain(6)
+    pal = SkinPalette([SubjectFrame(sk, scale=0.5), SubjectFrame(sk, scale=2.0)])
+    kinds = ["translations", "root", "neither", "blend"]
+    for step in range(60):
+        kind = kinds[int(rng.integers(len(kinds)))]
+        index = int(rng.integers(2))
+        rot = quat.normalize(rng.normal(size=(6, 4)))
+        trans = rng.normal(size=(6, 3))
+        root = rng.normal(size=3)
+        if kind == "translations":
+            pal.set_pose(index, rot, root, trans)
+            want_t = np.concatenate([root[None], trans[1:]])
+        elif kind == "root":
+            pal.set_pose(index, rot, root)
+            want_t = np.concatenate([root[None], sk.offsets[1:]])
+        elif kind == "neither":
+            pal.set_pose(index, rot)
+            want_t = np.asarray(sk.offsets, dtype=np.float64)
+        else:
+            rot_b = quat.normalize(rng.normal(size=(6, 4)))
+            pal.set_pose_blend(index, (rot, root, None), (rot_b, None, trans), 0.25)
+            ta = np.concatenate([root[None], sk.offsets[1:]])
+            want_t = ta + 0.25 * (trans - ta)
+            rot = quat.slerp(rot, rot_b, 0.25)
+        pal.update()
+        wr, wp = forward_kinematics(sk, rot[None], want_t[None])
+        got_r, got_p = pal.world_pose(index)
+        assert_quaternion_equal(got_r, wr[0], atol=1e-9)
+        np.testing.assert_allclose(got_p, wp[0], atol=1e-9, err_msg=f"step {step}: {kind}")

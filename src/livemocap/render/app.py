@@ -67,6 +67,8 @@ _HUD_INTERVAL_NS = 250_000_000
 #: A pushed pose is refused when a rotation's squared norm is this far from 1 (0.1 % off unit
 #: length; float32 poses are ~1e-7 off), whatever the number of joints.
 _NORM_TOLERANCE = 2e-3
+#: Sums the squares of (M, 4) rows in one matmul (float32, so float32 rows stay float32).
+_ONES4 = np.ones(4, dtype=np.float32)
 
 
 @dataclass
@@ -983,7 +985,7 @@ def poses_valid(
     full = [r for r, keep in zip(rots, out, strict=True) if keep]
     if full:
         flat = np.concatenate(full) if len(full) > 1 else full[0]
-        err = np.abs(np.einsum("ij,ij->i", flat, flat) - 1.0)
+        err = np.abs((flat * flat) @ _ONES4 - 1.0)  # a matmul is cheaper to call than einsum
         starts = [0]
         for r in full[:-1]:
             starts.append(starts[-1] + len(r))

@@ -124,7 +124,11 @@ def dual_quaternion(rotations: ArrayLike, translations: ArrayLike) -> FloatArray
 
 def dq_translation(dq: ArrayLike) -> FloatArray:
     """(N, 3) translations of (N, 8) unit dual quaternions: ``2 vec(d * conj(r))``."""
-    a = np.asarray(dq, dtype=np.float64).reshape(-1, 8)
+    return _translations(np.asarray(dq, dtype=np.float64).reshape(-1, 8))
+
+
+def _translations(a: FloatArray) -> FloatArray:
+    """:func:`dq_translation` of a float64 (N, 8) array, for the per-frame path."""
     out: FloatArray = ((a[:, 4:] @ _EXPAND_D) * (a[:, :4] @ _EXPAND_R4)) @ _TRANS_OF_DR
     return out
 
@@ -205,7 +209,14 @@ class Forest:
             (bounds[d], bounds[d + 1], self.inverse[glob[self.order[bounds[d] : bounds[d + 1]]]])
             for d in range(1, max_depth + 1)
         ]
-        self._world = np.zeros((self.n_joints, 8))
+        # Buffers every call writes into: a fresh (N, 64) array a frame is over glibc's 128 KiB
+        # mmap threshold at 8 subjects, and paged in anew (38 page faults) each time.
+        n = self.n_joints
+        self._local = np.zeros((n, 8))
+        self._right_t = np.zeros((n, 8, 8))
+        self._right_t_flat = self._right_t.reshape(n, 64)
+        # Rows as (N, 1, 8): a level's gather is then already the shape matmul takes.
+        self._world = np.zeros((n, 1, 8))
 
     def world(
         self,
@@ -224,19 +235,20 @@ class Forest:
         if self.n_joints == 0:
             return np.zeros((0, 8))
         # One gather of the 8-wide result rather than two of the inputs.
-        local = dual_quaternion(rotations, translations)[self.order]
-        right_t = _right_matrices_t(local)
+        local = np.take(dual_quaternion(rotations, translations), self.order, 0, out=self._local)
+        right_t = self._right_t
+        np.matmul(local, _R8T_BASIS, out=self._right_t_flat)
         world = self._world
         n = self.n_roots
         if root_frames is None:
-            world[:n] = local[:n]
+            world[:n, 0] = local[:n]
         else:
-            np.matmul(root_frames[:, None, :], right_t[:n], out=world[:n, None, :])
+            np.matmul(root_frames[:, None, :], right_t[:n], out=world[:n])
         for a, b, parent in self.levels:
             # W_child = W_parent * L_child = R8(L_child) @ W_parent, a whole depth at once (as
             # rows: W_parent^T @ R8(L_child)^T).
-            np.matmul(world[parent][:, None, :], right_t[a:b], out=world[a:b, None, :])
-        out: FloatArray = world[self.inverse]
+            np.matmul(world[parent], right_t[a:b], out=world[a:b])
+        out: FloatArray = world[self.inverse, 0]
         return out
 
 
@@ -290,10 +302,10 @@ class SkinPalette:
     Args:
         subjects: the subjects, in palette order.
 
-    Each frame: :meth:`set_pose` for every subject with a new pose (or write :attr:`rotations` and
-    :attr:`translations` directly: (N, 4) and (N, 3), global order, translations already in
-    metres), then :meth:`update`. :attr:`image` is then the (rows, PALETTE_WIDTH, 4) float32
-    texture content.
+    Each frame: :meth:`set_pose` (or :meth:`set_pose_blend`) for every subject with a new pose,
+    then :meth:`update`. :attr:`rotations` and :attr:`translations` ((N, 4) and (N, 3), global
+    order, translations in metres) hold what was set; :attr:`image` is then the
+    (rows, PALETTE_WIDTH, 4) float32 texture content.
     """
 
     def __init__(self, subjects: Sequence[SubjectFrame]) -> None:
@@ -310,6 +322,14 @@ class SkinPalette:
         self._translations_b = np.zeros((n, 3))
         self._alpha = np.zeros(n)
         self._rest_translations: list[FloatArray] = []
+        # Per subject, Python-side state that spares numpy calls on the per-frame path: its
+        # joint slice and scale, whether it is blending (alpha not all 0), and, per pose buffer,
+        # whether its translations differ from the rest offsets below the root.
+        self._slices = [self.joints(i) for i in range(len(self.subjects))]
+        self._scales = [float(s.scale) for s in self.subjects]
+        self._blending = [False] * len(self.subjects)
+        self._moved = [False] * len(self.subjects)
+        self._moved_b = [False] * len(self.subjects)
         self.image = np.zeros((self.rows, PALETTE_WIDTH, 4), dtype=np.float32)
         self._texels = self.image.reshape(-1, TEXELS_PER_JOINT, 4)[:n]
         root_of = np.zeros(n, dtype=np.int64)
@@ -354,9 +374,12 @@ class SkinPalette:
             translations: (J, 3) local translations in skeleton units, or None for the rest
                 offsets (with ``root`` for node 0).
         """
-        j = self.joints(index)
-        self._write(j, index, self.rotations, self.translations, rotations, root, translations)
-        self._alpha[j] = 0.0
+        j = self._slices[index]
+        self._write(j, index, self.rotations, self.translations, self._moved, rotations, root,
+                    translations)  # fmt: skip
+        if self._blending[index]:
+            self._alpha[j] = 0.0
+            self._blending[index] = False
 
     def set_pose_blend(
         self,
@@ -368,10 +391,11 @@ class SkinPalette:
         """Write a pose between two: ``a`` and ``b`` are (rotations, root, translations) as in
         :meth:`set_pose`; rotations are slerped and translations lerped at ``alpha`` in [0, 1]
         (at the next :meth:`update`, batched with every other subject's)."""
-        j = self.joints(index)
-        self._write(j, index, self.rotations, self.translations, *a)
-        self._write(j, index, self._rotations_b, self._translations_b, *b)
+        j = self._slices[index]
+        self._write(j, index, self.rotations, self.translations, self._moved, *a)
+        self._write(j, index, self._rotations_b, self._translations_b, self._moved_b, *b)
         self._alpha[j] = min(1.0, max(0.0, float(alpha)))
+        self._blending[index] = True
 
     def _write(
         self,
@@ -379,18 +403,23 @@ class SkinPalette:
         index: int,
         rot_out: FloatArray,
         trans_out: FloatArray,
+        moved: list[bool],
         rotations: ArrayLike,
         root: ArrayLike | None,
         translations: ArrayLike | None,
     ) -> None:
-        scale = self.subjects[index].scale
+        scale = self._scales[index]
         rot_out[j] = rotations
         if translations is not None:
-            trans_out[j] = np.asarray(translations, dtype=np.float64) * scale
-        else:
+            np.multiply(translations, scale, out=trans_out[j])
+            moved[index] = True
+        elif moved[index] or root is None:
+            # Rest offsets below the root: written only when something else was there (a bus
+            # frame always has a root and rarely translations, so usually nothing is written).
             trans_out[j] = self._rest_translations[index]
+            moved[index] = False
         if root is not None:
-            trans_out[j.start] = np.asarray(root, dtype=np.float64) * scale
+            np.multiply(root, scale, out=trans_out[j.start])
 
     def set_bind(
         self, index: int, bind_rotations: ArrayLike | None, bind_positions: ArrayLike | None
@@ -431,15 +460,15 @@ class SkinPalette:
         if self.n_joints == 0:
             return
         rot, trans = self.rotations, self.translations
-        if self._alpha.any():
+        if any(self._blending):
             t = self._alpha
             rot = _slerp_rows(rot, self._rotations_b, t)
             trans = trans + t[:, None] * (self._translations_b - trans)
-        self.world = self.forest.world(rot, trans, self._root_frames)
-        skin = np.matmul(self.world[:, None, :], self._unbind)[:, 0, :]
+        world = self.world = self.forest.world(rot, trans, self._root_frames)
+        skin = np.matmul(world[:, None, :], self._unbind).reshape(-1, 8)
         texels = self._texels
         texels[:, :2] = skin.reshape(-1, 2, 4)
-        texels[:, 2, :3] = dq_translation(skin)
+        texels[:, 2, :3] = _translations(skin)
 
     def positions(self, index: int | None = None) -> FloatArray:
         """(J, 3) render-world joint positions (metres) of subject ``index``, or (N, 3) of all."""
