@@ -203,9 +203,10 @@ class Limits:
     max_subject_bytes: int = MAX_SUBJECT_BYTES
     max_name_bytes: int = MAX_NAME_BYTES
     max_text_bytes: int = MAX_TEXT_BYTES
-    # Topic bytes -> (kind, subject) of topics that passed these limits: one dict lookup per
-    # message, and the subject length is checked only for a topic not seen before.
-    _topics: dict[bytes, tuple[str, str]] = field(
+    # (kind bytes, subject bytes) -> (kind, subject) of topics that passed these limits: one
+    # dict lookup per message, and the subject length is checked only for a topic not seen
+    # before.
+    _topics: dict[tuple[bytes, bytes], tuple[str, str]] = field(
         default_factory=dict, init=False, compare=False, repr=False
     )
 
@@ -1089,6 +1090,10 @@ def encode(message: Message) -> bytes:
 # Decoding
 
 _UNPACK_ERRORS = (ValueError, TypeError, msgpack.UnpackException)
+# Messages up to this size are split into topic parts and a body copy (cheaper than a view);
+# larger ones only have their head split and their body viewed.
+_SPLIT_BYTES = 4096
+_new = object.__new__
 
 
 def _schema(detail: str) -> MessageError:
@@ -1556,31 +1561,41 @@ def decode(
         MessageError: with ``reason`` telling what was wrong (see :class:`MessageError`).
     """
     cap = limits.max_message_bytes if max_bytes is None else max_bytes
-    if len(message) > cap:
-        raise MessageError("size", f"message of {len(message)} bytes exceeds {cap} bytes")
-    i = message.find(b"/", 3, _KIND_END)
-    j = message.find(b"/", i + 1, i + _SUBJECT_SPAN) if i > 3 else -1
+    size = len(message)
+    if size > cap:
+        raise MessageError("size", f"message of {size} bytes exceeds {cap} bytes")
+    # One split finds the topic's parts and (for a message of usual size) copies out the body,
+    # cheaper than two bounded finds, a topic slice and a memoryview. Only topics that passed
+    # split_topic and these limits are in the cache, so a hit is as good as that check.
+    parts = (message if size <= _SPLIT_BYTES else message[:_SPLIT_BYTES]).split(b"/", 3)
     topics = limits._topics
-    known = topics.get(message[: j + 1]) if j > 0 else None
+    known = topics.get((parts[1], parts[2])) if len(parts) == 4 and parts[0] == b"lm" else None
     if known is None:
         kind, subject, offset = split_topic(message)
-        n = offset - i - 2  # the subject's bytes
+        kind_end = 3 + len(kind)
+        n = offset - kind_end - 2  # the subject's bytes
         if n > limits.max_subject_bytes:
             raise MessageError(
                 "subject-too-long", f"subject of {n} bytes, the limit is {limits.max_subject_bytes}"
             )
         if len(topics) >= _CACHE_LIMIT:
             topics.clear()
-        topics[message[:offset]] = (kind, subject)
+        topics[(message[3:kind_end], message[kind_end + 1 : offset - 1])] = (kind, subject)
+        packed: bytes | memoryview = (
+            message[offset:] if size <= _SPLIT_BYTES else memoryview(message)[offset:]
+        )
     else:
         kind, subject = known
-        offset = j + 1
+        if size <= _SPLIT_BYTES:
+            packed = parts[3]
+        else:
+            packed = memoryview(message)[len(parts[1]) + len(parts[2]) + 5 :]
     try:
         # raw=False, use_list=True, strict_map_key=True and timestamp=0 are msgpack 1.x's own
         # defaults (pyproject requires >= 1.0), and a bin is bounded by the buffer, which is at
         # most ``cap`` bytes: only the limits that differ are passed (each keyword costs time).
         body = msgpack.unpackb(
-            memoryview(message)[offset:],
+            packed,
             max_str_len=MAX_TEXT_BYTES,
             max_array_len=MAX_LIST_LEN,
             max_map_len=MAX_MAP_LEN,
@@ -1594,6 +1609,49 @@ def decode(
         raise MessageError(
             "msgpack", f"{kind} body is not one valid msgpack value ({exc})"
         ) from None
+    if kind == "frame" and type(body) is list and len(body) == 10:
+        # The hot path: a well-formed 1.0 frame in one combined test, built here without a
+        # call. Anything else (an error to explain, a newer minor's extra fields) goes the
+        # general way below, which decides exactly as this does.
+        version, sid, source, seq, tc, tp, clock, root, rot, trans = body
+        if (
+            version == PROTOCOL_MAJOR
+            and type(sid) is str
+            and len(sid) == 16
+            and type(source) is int
+            and source >= 0
+            and type(seq) is int
+            and seq >= 0
+            and type(tc) is int
+            and _I64_MIN <= tc <= _I64_MAX
+            and type(tp) is int
+            and _I64_MIN <= tp <= _I64_MAX
+            and (clock == "realtime" or clock == "monotonic")
+            and type(root) is bytes
+            and len(root) == 12
+            and type(rot) is bytes
+        ):
+            nbytes = len(rot)
+            n = nbytes >> 4
+            if (
+                not nbytes & 15
+                and 0 < n <= limits.max_joints
+                and (trans is None or (type(trans) is bytes and len(trans) == 12 * n))
+            ):
+                f = _new(Frame)
+                f.subject = subject
+                f.skeleton_id = sid
+                f.source = source
+                f.seq = seq
+                f.capture_ns = tc
+                f.publish_ns = tp
+                f.clock = clock
+                f.received_ns = 0
+                f._root = root
+                f._rot = rot
+                f._trans = trans
+                f.n_joints = n
+                return f
     if type(body) is not list or not body or body[0] != PROTOCOL_MAJOR:
         _check_envelope(kind, body)
     try:
