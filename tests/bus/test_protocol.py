@@ -71,6 +71,45 @@ def test_frame_round_trip() -> None:
     assert isinstance(g, P.Frame) and g.translations is None
 
 
+@pytest.mark.parametrize("n", [1, 31, 1024])
+@pytest.mark.parametrize("source", [1, 2**32, 2**64 - 1])
+def test_frame_encoder_writes_what_msgpack_writes(n: int, source: int) -> None:
+    # The encoder lays usual frames out with struct: its bytes must be msgpack's own, at every
+    # integer width of seq and the timestamps and for every input layout it takes a shortcut on.
+    rng = np.random.default_rng(n)
+    rot = rng.normal(size=(n, 4))
+    trans = rng.normal(size=(n, 3))
+    rest = rng.normal(size=3)
+    enc = P.FrameEncoder("alice", "0123456789abcdef", n, source=source, clock="monotonic",
+                         rest_root=rest)  # fmt: skip
+    ints = [0, 127, 128, 255, 256, 65535, 65536, 2**32 - 1, 2**32, 2**63, 2**64 - 1]
+    stamps = [-(2**63), -1, 0, 2**32 - 1, 2**32, 1_700_000_000_123_456_789, 2**63 - 1]
+    inputs = [
+        (rot, rest, None),
+        (rot.astype("<f4"), rest.astype("<f4"), trans),
+        (np.asfortranarray(rot), rest.tolist(), trans.astype("<f4")),
+        (rot.astype(">f8"), rest.astype(">f4"), np.asfortranarray(trans)),
+        (rot.tolist(), None, trans.tolist()),
+    ]
+    for seq in ints:
+        for t in stamps:
+            for r, root, tr in inputs:
+                body = [1, "0123456789abcdef", source, seq, t, t + 1, "monotonic",
+                        np.asarray(rest if root is None else root, "<f4").tobytes(),
+                        np.asarray(r, "<f4").tobytes(),
+                        None if tr is None else np.asarray(tr, "<f4").tobytes()]  # fmt: skip
+                expected = b"lm/frame/alice/" + msgpack.packb(body, use_bin_type=True)
+                assert enc.encode(seq, t, t + 1, root, r, tr) == expected, (seq, t)
+    with pytest.raises(P.MessageError, match="rotations must be"):
+        enc.encode(0, 2**40, 2**40, None, rot[:, :3])
+    with pytest.raises(P.MessageError, match="root must be"):
+        enc.encode(0, 2**40, 2**40, rest[:2], rot)
+    with pytest.raises(P.MessageError, match="translations must have shape"):
+        enc.encode(0, 2**40, 2**40, None, rot, trans[:, :2])
+    with pytest.raises(OverflowError):
+        enc.encode(2**64, 2**40, 2**40, None, rot)  # msgpack's own refusal, as before
+
+
 def test_skeleton_round_trip_is_exact_and_id_checked() -> None:
     sk = make_skeleton(40, units="m")
     msg = P.SkeletonMessage(

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+import struct
 import threading
 import time
 from collections.abc import Iterable, Mapping, Sequence
@@ -133,7 +134,12 @@ Scalar: TypeAlias = bool | int | float | str | None
 
 F32 = NDArray[np.float32]
 _F4 = np.dtype("<f4")
+_F8 = np.dtype("<f8")
 _U64 = 1 << 64
+_U32 = 1 << 32
+# msgpack's shortest forms of an unsigned integer below 128, 2^8, 2^16, 2^32 and 2^64:
+# (marker byte, struct code).
+_SEQ_WIDTHS = ((b"", "B"), (b"\xcc", "B"), (b"\xcd", "H"), (b"\xce", "I"), (b"\xcf", "Q"))
 _I64_MIN = -(1 << 63)
 _I64_MAX = (1 << 63) - 1
 
@@ -817,7 +823,7 @@ def encode_frame(
 class FrameEncoder:
     """Encodes the frames of one subject, fast: topic, skeleton id, source and clock fixed.
 
-    Not thread-safe (it owns a msgpack packer); use one per thread.
+    Not thread-safe (it owns a msgpack packer and conversion buffers); use one per thread.
 
     Args:
         subject: subject name.
@@ -825,10 +831,19 @@ class FrameEncoder:
         n_joints: J, the skeleton's node count (End Sites included).
         source: publisher instance id (uint64).
         clock: clock of the timestamps.
+        rest_root: (3,) translation of node 0 that :meth:`encode` sends when given no root
+            (the skeleton's rest offset of node 0), in skeleton units.
     """
 
     def __init__(
-        self, subject: str, skeleton_id: str, n_joints: int, *, source: int, clock: Clock
+        self,
+        subject: str,
+        skeleton_id: str,
+        n_joints: int,
+        *,
+        source: int,
+        clock: Clock,
+        rest_root: ArrayLike = (0.0, 0.0, 0.0),
     ) -> None:
         if not 0 < n_joints <= MAX_JOINTS:
             raise MessageError("length", f"a skeleton has 1-{MAX_JOINTS} nodes, got {n_joints}")
@@ -841,34 +856,137 @@ class FrameEncoder:
         self.clock: Clock = clock
         self._rot_shape = (n_joints, 4)
         self._trans_shape = (n_joints, 3)
+        self._rest_root = _f32(rest_root, (3,), "rest root")
+        # float64 arrays are cast into these (an assignment costs about half of np.asarray's
+        # conversion); the bytes are copied out, so reusing them is safe.
+        self._rot_buf = np.empty(self._rot_shape, _F4)
+        self._root_buf = np.empty(3, _F4)
         self._packer = msgpack.Packer(use_bin_type=True, datetime=False)
+        self._mid = self._rot_head = self._trans_head = b""
+        self._layouts = self._struct_layouts()
+
+    def _struct_layouts(self) -> list[tuple[bytes, struct.Struct, struct.Struct]] | None:
+        """Per width of the msgpack seq field: the constant bytes before seq, and one
+        ``struct`` layout of the whole message each without and with translations.
+
+        The usual frame (timestamps of 2^32 ns and more, as both clocks give) is then one
+        ``struct.pack`` call instead of a list packed by msgpack, with the same bytes: msgpack
+        writes every integer in its shortest form, and the timestamps' is uint64. None (packer
+        only) if the fixed fields cannot be packed (a source over 64 bits: encode says so).
+        """
+        pk = self._packer
+        n = self.n_joints
+        try:
+            head = (
+                self.topic
+                + b"\x9a"  # array of 10
+                + pk.pack(PROTOCOL_MAJOR)
+                + pk.pack(self.skeleton_id)
+                + pk.pack(self.source)
+            )
+        except (OverflowError, TypeError, ValueError):
+            return None
+        mid = pk.pack(self.clock) + b"\xc4\x0c"  # then the 12 bytes of root
+        rot_head = pk.pack(bytes(16 * n))[: -16 * n]
+        trans_head = pk.pack(bytes(12 * n))[: -12 * n]
+        rest = f"BQBQ{len(mid)}s12s{len(rot_head)}s{16 * n}s"
+        out = []
+        for marker, code in _SEQ_WIDTHS:
+            first = f">{len(head) + len(marker)}s{code}{rest}"
+            out.append(
+                (
+                    head + marker,
+                    struct.Struct(first + "B"),  # translations nil (0xc0)
+                    struct.Struct(first + f"{len(trans_head)}s{12 * n}s"),
+                )
+            )
+        self._mid, self._rot_head, self._trans_head = mid, rot_head, trans_head
+        return out
 
     def encode(
         self,
         seq: int,
         capture_ns: int,
         publish_ns: int,
-        root: ArrayLike,
+        root: ArrayLike | None,
         rotations: ArrayLike,
         translations: ArrayLike | None = None,
     ) -> bytes:
         """One frame message (see :func:`encode_frame` for units and shapes).
 
-        J <= MAX_JOINTS keeps every frame far below the size cap, so no size check is needed.
+        ``root`` None sends ``rest_root``. J <= MAX_JOINTS keeps every frame far below the size
+        cap, so no size check is needed.
         """
-        rot = np.asarray(rotations, dtype=_F4, order="C")
-        if rot.shape != self._rot_shape:
-            raise MessageError(
-                "length", f"{self.subject!r}: rotations must be {self._rot_shape}, got {rot.shape}"
-            )
-        rt = np.asarray(root, dtype=_F4)
-        if rt.shape != (3,):
-            raise MessageError("length", f"{self.subject!r}: root must be (3,), got {rt.shape}")
+        # numpy arrays of float32 or float64 in the right shape (what sources pass) take a
+        # shortcut to their float32 bytes; anything else is converted by np.asarray.
+        if (
+            type(rotations) is np.ndarray
+            and rotations.shape == self._rot_shape
+            and (rotations.dtype is _F4 or rotations.dtype is _F8)
+        ):
+            if rotations.dtype is _F4:
+                rot_bytes = rotations.tobytes()
+            else:
+                buf = self._rot_buf
+                buf[...] = rotations
+                rot_bytes = buf.tobytes()
+        else:
+            rot = np.asarray(rotations, dtype=_F4, order="C")
+            if rot.shape != self._rot_shape:
+                raise MessageError(
+                    "length",
+                    f"{self.subject!r}: rotations must be {self._rot_shape}, got {rot.shape}",
+                )
+            rot_bytes = rot.tobytes()
+        if root is None:
+            root_bytes = self._rest_root
+        elif (
+            type(root) is np.ndarray
+            and root.shape == (3,)
+            and (root.dtype is _F4 or root.dtype is _F8)
+        ):
+            if root.dtype is _F4:
+                root_bytes = root.tobytes()
+            else:
+                rbuf = self._root_buf
+                rbuf[...] = root
+                root_bytes = rbuf.tobytes()
+        else:
+            rt = np.asarray(root, dtype=_F4)
+            if rt.shape != (3,):
+                raise MessageError("length", f"{self.subject!r}: root must be (3,), got {rt.shape}")
+            root_bytes = rt.tobytes()
         trans = None
         if translations is not None:
             trans = _f32(translations, self._trans_shape, "translations")
+        layouts = self._layouts
+        if (
+            layouts is not None
+            and type(seq) is int
+            and type(capture_ns) is int
+            and type(publish_ns) is int
+            and 0 <= seq < _U64
+            and _U32 <= capture_ns < _U64
+            and _U32 <= publish_ns < _U64
+        ):
+            if seq < 128:
+                head, nil, full = layouts[0]
+            elif seq < 256:
+                head, nil, full = layouts[1]
+            elif seq < 65536:
+                head, nil, full = layouts[2]
+            elif seq < _U32:
+                head, nil, full = layouts[3]
+            else:
+                head, nil, full = layouts[4]
+            mid, rot_head = self._mid, self._rot_head
+            if trans is None:
+                return nil.pack(head, seq, 0xCF, capture_ns, 0xCF, publish_ns, mid, root_bytes,
+                                rot_head, rot_bytes, 0xC0)  # fmt: skip
+            return full.pack(head, seq, 0xCF, capture_ns, 0xCF, publish_ns, mid, root_bytes,
+                             rot_head, rot_bytes, self._trans_head, trans)  # fmt: skip
         body = [PROTOCOL_MAJOR, self.skeleton_id, self.source, seq, capture_ns, publish_ns,
-                self.clock, rt.tobytes(), rot.tobytes(), trans]  # fmt: skip
+                self.clock, root_bytes, rot_bytes, trans]  # fmt: skip
         out: bytes = self.topic + self._packer.pack(body)
         return out
 

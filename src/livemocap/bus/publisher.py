@@ -58,7 +58,6 @@ def default_name() -> str:
 class _Stream:
     skeleton: SkeletonMessage | None = None
     frames: FrameEncoder | None = None
-    root_rest: ArrayLike = (0.0, 0.0, 0.0)
     frame_seq: int = 0
     markerset: MarkerSet | None = None
     n_markers: int = 0
@@ -204,9 +203,13 @@ class Publisher:
         st = self._stream(subject)
         st.skeleton = msg
         st.frames = FrameEncoder(
-            subject, msg.skeleton_id, skeleton.n_joints, source=self.source, clock=self.clock
+            subject,
+            msg.skeleton_id,
+            skeleton.n_joints,
+            source=self.source,
+            clock=self.clock,
+            rest_root=skeleton.offsets[0],
         )
-        st.root_rest = np.ascontiguousarray(skeleton.offsets[0], dtype="<f4")
         self._cache.put(topic("skeleton", subject), data)
         self._send(data)
         return msg.skeleton_id
@@ -243,13 +246,9 @@ class Publisher:
             seq = st.frame_seq
         st.frame_seq = seq + 1
         now = time.time_ns() if self.clock == "realtime" else time.monotonic_ns()
+        # A root of None is the encoder's: node 0's rest offset.
         data = enc.encode(
-            seq,
-            now if capture_ns is None else capture_ns,
-            now,
-            st.root_rest if root is None else root,
-            rotations,
-            translations,
+            seq, now if capture_ns is None else capture_ns, now, root, rotations, translations
         )
         self._send_bytes(data)
         self.sent += 1
