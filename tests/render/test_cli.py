@@ -91,11 +91,12 @@ def test_window_under_xvfb(tmp_path: Path) -> None:
 
 @pytest.mark.data
 @pytest.mark.timeout(120)
-@pytest.mark.parametrize("shared", [False, True], ids=["conflated", "shared-socket"])
+@pytest.mark.parametrize("shared", [False, True], ids=["conflated", "shared-socket-cpu-fk"])
 def test_replay_bus_headless_renderer(tmp_path: Path, shared: bool) -> None:
     """01_01.bvh replayed on a bound ipc endpoint; the headless renderer subscribes, draws the
     mannequin and reports capture-to-display latency from its HUD counters. By default its
-    frames come on a conflating socket of their own; ``--shared-socket`` keeps them on one."""
+    frames come on a conflating socket of their own and FK runs on the GPU; the other case
+    keeps them on one socket (``--shared-socket``) and poses on the CPU (``--fk cpu``)."""
     bvh = need_file(SHARED_DATA / "bvh" / "01_01.bvh")
     d = Path(os.environ.get("TMPDIR", "/tmp")) / f"lmr{os.getpid()}"
     d.mkdir(mode=0o700, exist_ok=True)
@@ -110,7 +111,7 @@ def test_replay_bus_headless_renderer(tmp_path: Path, shared: bool) -> None:
         snap, stats_path = tmp_path / "e2e.png", tmp_path / "e2e.json"
         p = livemocap("render", "--headless", "--endpoint", ep, "--frames", "40",
                       "--size", "320x240", "--snapshot", str(snap), "--stats", str(stats_path),
-                      "--wait", "30", *(["--shared-socket"] if shared else []),
+                      "--wait", "30", *(["--shared-socket", "--fk", "cpu"] if shared else []),
                       timeout=90)  # fmt: skip
         assert p.returncode == 0, p.stderr
         stats = json.loads(stats_path.read_text())

@@ -3,7 +3,9 @@
 Poses are real: frames of ../shared/data/bvh/01_01.bvh (CMU, 38 nodes, "cmu" units, 1 unit =
 5.6 cm). Bodies are the generated mannequin and a bone-tube mesh with 3 influences per vertex.
 The GPU works in the render world (metres, Y up); its output is taken back to skeleton space
-before comparing, within 1e-4 of the skeleton's unit.
+before comparing, within 1e-4 of the skeleton's unit. Every case runs with the palette posed on
+the CPU (float64) and on the GPU (``shaders/fk.frag``, float32): the comparison then covers the
+GPU's forward kinematics as well.
 """
 
 from __future__ import annotations
@@ -54,6 +56,7 @@ def _check(
     *,
     scale: float,
     up: str,
+    fk: str,
 ) -> float:
     fbo = ctx.simple_framebuffer((4, 4))
     fbo.use()
@@ -69,10 +72,19 @@ def _check(
     inv_up = quat.conjugate(frames[index].up)
     worst = 0.0
     try:
+        if fk == "gpu":
+            # Static texels only: texels 0-2 must come from the GPU, not from this upload.
+            static = pal.image.copy()
+            static.reshape(-1, 5, 4)[:, :3] = np.nan
+            scene.upload_palette(static)
         for rot, trans in poses:
             pal.set_pose(index, rot, translations=trans)
-            pal.update()
-            scene.upload_palette(pal.image)
+            if fk == "gpu":
+                pal.pack()
+                scene.pose_on_gpu(pal.pose_image, pal.n_joints)
+            else:
+                pal.update()
+                scene.upload_palette(pal.image)
             wr, wp = forward_kinematics(skeletons[index], rot[None], trans[None])
             for mode, skin in (("lbs", skin_lbs), ("dqs", skin_dqs)):
                 pos, nrm = scene.capture(gpu, pal.bases[index], mode)
@@ -91,8 +103,9 @@ def _check(
     return worst
 
 
+@pytest.mark.parametrize("fk", ["cpu", "gpu"])
 @pytest.mark.parametrize("body", ["mannequin", "tubes"])
-def test_gpu_skinning_equals_cpu_on_a_real_clip(gl_ctx: Any, cmu: Clip, body: str) -> None:
+def test_gpu_skinning_equals_cpu_on_a_real_clip(gl_ctx: Any, cmu: Clip, body: str, fk: str) -> None:
     sk = cmu.skeleton
     mesh, binding = _mannequin(sk) if body == "mannequin" else bone_tubes(sk)
     if mesh.normals is None:
@@ -101,11 +114,14 @@ def test_gpu_skinning_equals_cpu_on_a_real_clip(gl_ctx: Any, cmu: Clip, body: st
         mesh.normals = vertex_normals(mesh.vertices, mesh.faces)
     walk = walk_clip(duration=1.0).skeleton
     poses = [(cmu.rotations[f], cmu.translations[f]) for f in (0, 900, 1800, 2751)]
-    worst = _check(gl_ctx, [walk, sk], 1, mesh, binding, poses, scale=0.0254 / 0.45, up="y")
+    worst = _check(gl_ctx, [walk, sk], 1, mesh, binding, poses, scale=0.0254 / 0.45, up="y", fk=fk)
     assert worst > 0.0  # the comparison saw real float32 differences, not copies
 
 
-def test_gpu_skinning_z_up_and_a_far_palette_row(gl_ctx: Any, rng: np.random.Generator) -> None:
+@pytest.mark.parametrize("fk", ["cpu", "gpu"])
+def test_gpu_skinning_z_up_and_a_far_palette_row(
+    gl_ctx: Any, rng: np.random.Generator, fk: str
+) -> None:
     """8 subjects of 256 joints (2 palette rows); the last one, Z up, with big random rotations
     (DQS hemisphere flips) skins like the CPU."""
     sk = chain(256)
@@ -118,4 +134,4 @@ def test_gpu_skinning_z_up_and_a_far_palette_row(gl_ctx: Any, rng: np.random.Gen
         trans = sk.offsets.copy()
         trans[0] = rng.uniform(-1, 1, 3)
         poses.append((rot, trans))
-    _check(gl_ctx, skeletons, 7, mesh, binding, poses, scale=1.0, up="z")
+    _check(gl_ctx, skeletons, 7, mesh, binding, poses, scale=1.0, up="z", fk=fk)

@@ -113,6 +113,13 @@ def register(sub: Any) -> None:
         help="mannequin detail (auto: low on software rendering)",
     )
     p.add_argument(
+        "--fk",
+        choices=["gpu", "cpu"],
+        default="gpu",
+        help="where forward kinematics runs: gpu (one shader pass; default) or cpu (float64 "
+        "numpy, then the whole palette is uploaded)",
+    )
+    p.add_argument(
         "--stale-after",
         type=float,
         default=1.0,
@@ -186,6 +193,7 @@ def run(args: argparse.Namespace) -> int:
         marker_up=args.marker_up,
         hud=not args.no_hud,
         detail=args.detail,
+        fk=args.fk,
         scene=SceneOptions(
             show_skeleton=not args.no_skeleton, marker_labels=bool(args.marker_labels)
         ),

@@ -63,6 +63,8 @@ FloatArray = NDArray[np.float64]
 F32 = NDArray[np.float32]
 
 MODES = ("latest", "smooth")
+#: Where forward kinematics runs (RenderConfig.fk).
+FK_MODES = ("gpu", "cpu")
 _HUD_INTERVAL_NS = 250_000_000
 #: A pushed pose is refused when a rotation's squared norm is this far from 1 (0.1 % off unit
 #: length; float32 poses are ~1e-7 off), whatever the number of joints.
@@ -94,6 +96,8 @@ class RenderConfig:
         detail: mannequin detail, "high", "low" or "auto" (low on software rasterizers).
         user_bodies: OBJ body file per subject name or skeleton id (automatic weights), tried
             before the mannequin.
+        fk: where forward kinematics runs: "gpu" (one pass writes the palette from the local
+            pose; the default) or "cpu" (float64 numpy, then the whole palette is uploaded).
     """
 
     width: int = 1280
@@ -112,6 +116,7 @@ class RenderConfig:
     screenshot_dir: Path = field(default_factory=Path)
     detail: str = "auto"
     user_bodies: dict[str, Path] = field(default_factory=dict)
+    fk: str = "gpu"
 
     def check(self) -> None:
         """Raise :class:`RenderError` on a bad setting."""
@@ -129,6 +134,8 @@ class RenderConfig:
             raise RenderError(f"marker up axis must be y or z, got {self.marker_up!r}")
         if self.detail not in ("auto", "high", "low"):
             raise RenderError(f"detail must be auto, high or low, got {self.detail!r}")
+        if self.fk not in FK_MODES:
+            raise RenderError(f"fk must be gpu or cpu, got {self.fk!r}")
 
 
 def metres_per_unit(skeleton: Skeleton) -> float:
@@ -234,6 +241,8 @@ class Renderer:
         self.subjects: dict[str, _Subject] = {}
         self.markers: dict[str, _Markers] = {}
         self.palette = SkinPalette([])
+        # Which palette's static texels, at which version, the GPU holds (GPU FK only).
+        self._static_on_gpu: tuple[SkinPalette, int] | None = None
         self._order: list[_Subject] = []
         self._layout_dirty = False
         self._markers_dirty = False
@@ -619,11 +628,23 @@ class Renderer:
         p1 = pc()
         self._pose(t0 if display_ns is None else display_ns)
         p2 = pc()
-        if self.palette.n_joints:
-            self.palette.update()
+        pal = self.palette
+        gpu_fk = self.config.fk == "gpu"
+        if pal.n_joints:
+            if gpu_fk:
+                pal.pack()
+            else:
+                pal.update()
         p3 = pc()
-        if self.palette.n_joints:
-            self.scene.upload_palette(self.palette.image)
+        if pal.n_joints:
+            if not gpu_fk:
+                self.scene.upload_palette(pal.image)
+            else:
+                static = (pal, pal.static_version)
+                if self._static_on_gpu != static:
+                    self.scene.upload_palette(pal.image)
+                    self._static_on_gpu = static
+                self.scene.pose_on_gpu(pal.pose_image, pal.n_joints)
         if self._markers_dirty:
             self._upload_markers()
         p4 = pc()
@@ -641,7 +662,7 @@ class Renderer:
         if self._follow is not None:
             s = self.subjects.get(self._follow)
             if s is not None and s.index >= 0 and s.index < len(self._order):
-                self.camera.follow(self.palette.positions(s.index)[0], smoothing=0.85)
+                self.camera.follow(self.palette.root_position(s.index), smoothing=0.85)
         self._update_text(size, t0)
         bodies = [
             BodyDraw(s.mesh, self.palette.bases[s.index], s.slot, s.stale, s.mesh_body.closed)
@@ -661,8 +682,9 @@ class Renderer:
         self.scene.draw(self.camera, size, bodies, self.options, layers)
         p6 = pc()
         #: Time of each part of the last draw, ns: "layout" (bodies, rebuilds, staleness),
-        #: "pose" (sampling), "fk", "upload" (palette and markers), "prepare" (camera, text,
-        #: draw list) and "submit" (GL calls; a software rasterizer shades vertices in them).
+        #: "pose" (sampling), "fk" (CPU FK, or packing the pose texture for GPU FK), "upload"
+        #: (textures, and the GPU FK pass), "prepare" (camera, text, draw list) and "submit"
+        #: (GL calls; a software rasterizer shades vertices in them).
         self.phase_ns = {
             "layout": p1 - p0,
             "pose": p2 - p1,

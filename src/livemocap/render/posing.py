@@ -32,11 +32,24 @@ vertices directly (:meth:`SubjectFrame.to_render` converts points).
 * texel 3: the joint's bind-pose position in the render world (xyz; static);
 * texel 4: x = style code (:func:`style_code`), y = parent's global index (-1 for a root).
 
-``S`` is formed here in float64, once per joint, rather than per vertex in the shader: the
-world and inverse-bind translations nearly cancel (both are metres from the origin), which in
-float32 costs precision, and the vertex shader is left with two texel fetches and a rotation per
-influence. A joint's current position, for the overlay, contact shadows and name tags, is
-``S`` applied to its bind position.
+``S`` is formed once per joint rather than per vertex: the vertex shader is left with two texel
+fetches and a rotation per influence. A joint's current position, for the overlay, contact
+shadows and name tags, is ``S`` applied to its bind position.
+
+**Where FK runs.** :meth:`SkinPalette.update` poses every joint on the CPU in float64 and fills
+texels 0-2 itself (the reference, and the renderer's ``fk="cpu"``). By default the renderer
+instead packs the local pose into the *pose texture* (:meth:`SkinPalette.pack`, same size and
+indexing as the palette) and the GPU writes texels 0-2 in one pass (``shaders/fk.frag``): each
+joint walks up its chain, so no Python work per joint or per depth is left on the frame:
+
+* texel 0: local rotation (w, x, y, z); texel 1: local translation (xyz, metres), w = parent's
+  global index (-1 for a root); written every frame;
+* texel 2: rotation of ``B^-1`` (w, x, y, z), texel 3: translation of ``B^-1`` (xyz), texel 4:
+  the subject's up rotation (w, x, y, z), which premultiplies its roots; static.
+
+In float32 on the GPU the world and inverse-bind translations nearly cancel (both are metres
+from the origin): for a subject within 10 m of the origin that costs a few micrometres
+(``tests/render/test_gpu_fk.py`` bounds it against the float64 reference).
 """
 
 from __future__ import annotations
@@ -332,6 +345,12 @@ class SkinPalette:
         self._moved_b = [False] * len(self.subjects)
         self.image = np.zeros((self.rows, PALETTE_WIDTH, 4), dtype=np.float32)
         self._texels = self.image.reshape(-1, TEXELS_PER_JOINT, 4)[:n]
+        #: The pose texture's image for GPU FK (see the module docstring), same shape as image.
+        self.pose_image = np.zeros((self.rows, PALETTE_WIDTH, 4), dtype=np.float32)
+        self._pose_texels = self.pose_image.reshape(-1, TEXELS_PER_JOINT, 4)[:n]
+        #: Counts changes of the palette's static texels (bind positions, styles, parents): a
+        #: renderer that lets the GPU write texels 0-2 uploads :attr:`image` when it moves.
+        self.static_version = 0
         root_of = np.zeros(n, dtype=np.int64)
         self._unbind = np.zeros((n, 8, 8))
         for i, (s, base) in enumerate(zip(self.subjects, self.bases, strict=True)):
@@ -345,11 +364,14 @@ class SkinPalette:
             self.set_bind(i, s.bind_rotations, s.bind_positions)
             self._texels[j, 4, 0] = [style_code(s.slot, end_site=bool(e)) for e in sk.end_site]
             self._texels[j, 4, 1] = np.where(sk.parents < 0, -1, sk.parents + base)
+            self._pose_texels[j, 1, 3] = np.where(sk.parents < 0, -1, sk.parents + base)
+            self._pose_texels[j, 4] = s.up
         roots = self.forest.order[: self.forest.n_roots]
         self._root_frames = np.zeros((len(roots), 8))
         for k, g in enumerate(roots.tolist()):
             self._root_frames[k, :4] = self.subjects[int(root_of[g])].up
-        self.world = np.zeros((n, 8))
+        self._world = np.zeros((n, 8))
+        self._world_current = False
         self.update()
 
     def joints(self, index: int) -> slice:
@@ -448,27 +470,67 @@ class SkinPalette:
         # S = W * B^-1 = R8(B^-1) @ W; kept transposed, for S^T = W^T @ R8(B^-1)^T.
         self._unbind[j] = _right_matrices_t(inv)
         self._texels[j, 3, :3] = render_bp
+        # The same B^-1 for the GPU, as a rotation and a translation.
+        self._pose_texels[j, 2] = inv[:, :4]
+        self._pose_texels[j, 3, :3] = dq_translation(inv)
+        self.static_version += 1
 
     def set_stale(self, index: int, stale: bool) -> None:
         """Mark subject ``index`` stale (greyed) or live in its style codes."""
         s = self.subjects[index]
         codes = [style_code(s.slot, end_site=bool(e), stale=stale) for e in s.skeleton.end_site]
         self._texels[self.joints(index), 4, 0] = codes
+        self.static_version += 1
 
-    def update(self) -> None:
-        """Pose every subject from :attr:`rotations` and :attr:`translations`; fill the image."""
-        if self.n_joints == 0:
-            return
+    def _local_pose(self) -> tuple[FloatArray, FloatArray]:
+        """(N, 4) rotations and (N, 3) translations to pose: blended where a subject blends."""
         rot, trans = self.rotations, self.translations
         if any(self._blending):
             t = self._alpha
             rot = _slerp_rows(rot, self._rotations_b, t)
             trans = trans + t[:, None] * (self._translations_b - trans)
-        world = self.world = self.forest.world(rot, trans, self._root_frames)
+        return rot, trans
+
+    def update(self) -> None:
+        """Pose every subject on the CPU (float64) and fill every texel of :attr:`image`."""
+        if self.n_joints == 0:
+            return
+        world = self._world = self.forest.world(*self._local_pose(), self._root_frames)
+        self._world_current = True
         skin = np.matmul(world[:, None, :], self._unbind).reshape(-1, 8)
         texels = self._texels
         texels[:, :2] = skin.reshape(-1, 2, 4)
         texels[:, 2, :3] = _translations(skin)
+
+    def pack(self) -> None:
+        """Write the local pose into :attr:`pose_image` for FK on the GPU (two array writes;
+        :attr:`image`'s texels 0-2 are left to the GPU). :attr:`world` is then computed only
+        when asked for."""
+        if self.n_joints == 0:
+            return
+        rot, trans = self._local_pose()
+        pt = self._pose_texels
+        pt[:, 0] = rot
+        pt[:, 1, :3] = trans
+        self._world_current = False
+
+    @property
+    def world(self) -> FloatArray:
+        """(N, 8) world transforms of every joint (render world, dual quaternions, float64) of
+        the pose last given to :meth:`update` or :meth:`pack`; computed on the CPU on demand
+        after :meth:`pack`."""
+        if not self._world_current and self.n_joints:
+            self._world = self.forest.world(*self._local_pose(), self._root_frames)
+            self._world_current = True
+        return self._world
+
+    def root_position(self, index: int) -> FloatArray:
+        """(3,) render-world position (metres) of subject ``index``'s node 0, without FK."""
+        g = self.bases[index]
+        t = self.translations[g]
+        if self._blending[index]:
+            t = t + self._alpha[g] * (self._translations_b[g] - t)
+        return quat.rotate(self.subjects[index].up, t)
 
     def positions(self, index: int | None = None) -> FloatArray:
         """(J, 3) render-world joint positions (metres) of subject ``index``, or (N, 3) of all."""

@@ -49,6 +49,7 @@ MARKER_WIDTH = 4096
 _UNIT_PALETTE = 0
 _UNIT_MARKERS = 1
 _UNIT_FONT = 2
+_UNIT_POSES = 3
 
 
 def _linear(rgb: tuple[float, float, float]) -> tuple[float, float, float]:
@@ -311,16 +312,23 @@ class Scene:
         self.programs["joint"] = self._program("disc.vert", "disc.frag")
         self.programs["marker"] = self._program("disc.vert", "disc.frag", {"MARKERS": 1})
         self.programs["text"] = self._program("text.vert", "text.frag")
+        self.programs["fk"] = self._program(
+            "fk.vert",
+            None,
+            varyings=["o_skin_real", "o_skin_dual", "o_skin_translation", "o_bind", "o_style"],
+        )
         self.u = {name: _Uniforms(prog) for name, prog in self.programs.items()}
         self._empty: dict[str, Any] = {
             name: self.track(ctx.vertex_array(self.programs[name], []))
-            for name in ("sky", "resolve", "ground", "shadow", "joint", "marker")
+            for name in ("sky", "resolve", "ground", "shadow", "joint", "marker", "fk")
         }
         for name in ("bone", "joint", "marker", "shadow", "resolve", "text"):
             self._uniform(name, "u_palette", _UNIT_PALETTE)
         for name in ("marker", "text"):
             self._uniform(name, "u_markers", _UNIT_MARKERS)
         self._uniform("text", "u_font", _UNIT_FONT)
+        self._uniform("fk", "u_poses", _UNIT_POSES)
+        self._uniform("fk", "u_palette", _UNIT_PALETTE)
         for name in ("body_lbs", "body_dqs", "capture"):
             self._uniform(name, "u_palette", _UNIT_PALETTE)
         for name in ("bone", "joint", "marker"):
@@ -331,6 +339,8 @@ class Scene:
         )
         self.font.filter = (moderngl.NEAREST, moderngl.NEAREST)
         self.palette: Any = None
+        self.poses: Any = None
+        self._fk_out: Any = None
         self.palette_rows = 0
         self.n_joints = 0
         self._bones: Any = None
@@ -386,10 +396,16 @@ class Scene:
         self.u[prog].put(name, data)
 
     def _allocate_palette(self, rows: int) -> None:
-        if self.palette is not None:
-            self.untrack(self.palette)
+        for obj in (self._fk_out, self.poses, self.palette):
+            if obj is not None:
+                self.untrack(obj)
         self.palette = self.track(self.ctx.texture((PALETTE_WIDTH, rows), 4, dtype="f4"))
         self.palette.filter = (self._mgl.NEAREST, self._mgl.NEAREST)
+        self.poses = self.track(self.ctx.texture((PALETTE_WIDTH, rows), 4, dtype="f4"))
+        self.poses.filter = (self._mgl.NEAREST, self._mgl.NEAREST)
+        # GPU FK's transform feedback target: the whole palette image, copied into the palette
+        # texture on the GPU (zeros past the last joint, as in SkinPalette.image).
+        self._fk_out = self.track(self.ctx.buffer(bytes(PALETTE_WIDTH * rows * 16)))
         self.palette_rows = rows
 
     def _allocate_markers(self, rows: int) -> None:
@@ -424,6 +440,25 @@ class Scene:
             self._allocate_palette(rows)
         self.palette.write(image)
 
+    def pose_on_gpu(self, pose_image: F32, n_joints: int) -> None:
+        """Forward kinematics on the GPU: write the (rows, PALETTE_WIDTH, 4) float32 pose
+        texture (``posing.SkinPalette.pack``), pose ``n_joints`` joints from it in one vertex
+        pass captured with transform feedback (``shaders/fk.vert``: a vertex per joint, which
+        on a software rasterizer runs without rasterizing anything), and copy the result into
+        the palette texture on the GPU. The palette's static texels (3 and 4) must be uploaded
+        already (:meth:`upload_palette`): the pass carries them through."""
+        if pose_image.shape[0] != self.palette_rows:
+            raise RenderError(
+                f"pose texture of {pose_image.shape[0]} rows for a palette of {self.palette_rows}"
+            )
+        if n_joints <= 0:
+            return
+        self.poses.write(pose_image)
+        self.poses.use(location=_UNIT_POSES)
+        self.palette.use(location=_UNIT_PALETTE)
+        self._empty["fk"].transform(self._fk_out, mode=self._mgl.POINTS, vertices=int(n_joints))
+        self.palette.write(self._fk_out)
+
     def upload_markers(self, texels: F32, groups: list[tuple[int, int]]) -> None:
         """Write (M, 4) float32 marker texels (render-world x, y, z, colour slot; NaN hides one);
         ``groups`` lists (first, count) per marker subject."""
@@ -442,7 +477,7 @@ class Scene:
         """Free every GPU object of the scene."""
         for obj in list(self._objects):
             self.untrack(obj)
-        self.palette = self.markers = self.font = None
+        self.palette = self.poses = self._fk_out = self.markers = self.font = None
 
     # ----------------------------------------------------------------- drawing
 
