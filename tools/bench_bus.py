@@ -14,6 +14,12 @@ Configurations are measured in interleaved rounds (each round runs every configu
 that load from other processes on the machine falls on all of them alike; samples are pooled over
 the rounds. Run: ``.venv/bin/python tools/bench_bus.py`` (about a minute); ``--rounds 1`` is
 quicker, ``--scale 2`` longer.
+
+The last section ("cost", alone with ``--only cost``, a few seconds) measures the Python cost per
+frame in one process: ``Publisher.publish_frame`` against bare pyzmq pack + send, and a
+``LosslessSubscriber`` drain against bare recv + unpackb + frombuffer, in interleaved chunks of
+1000 frames (8 subjects), as CPU time of the calling thread (so that other processes' load does
+not count; libzmq's I/O threads are not included, they do the same work for both).
 """
 
 from __future__ import annotations
@@ -57,7 +63,8 @@ def skeleton() -> Skeleton:
 
 def rotations() -> np.ndarray:
     q = np.random.default_rng(1).normal(size=(J, 4))
-    return q / np.linalg.norm(q, axis=1, keepdims=True)
+    unit: np.ndarray = q / np.linalg.norm(q, axis=1, keepdims=True)
+    return unit
 
 
 def pace(t0: float, i: int, period: float) -> None:
@@ -190,6 +197,151 @@ def proxy_proc(front: str, back: str) -> None:
     zmq.proxy(fe, be)
 
 
+# ------------------------------------------------------------------------------- cost
+
+
+COST_CHUNK = 1000  # frames per timed chunk
+COST_CHUNKS = 8  # chunks per round and side
+COST_ROUNDS = 3  # rounds per --rounds
+COST_SUBJECTS = 8
+
+
+def _bare_send_chunk(s: zmq.Socket[Any], topics: list[bytes], sid: str, seq: int) -> None:
+    # The bare producer's loop body: pack the same payload, send one ZeroMQ frame.
+    rot, root = ROT, np.zeros(3)
+    packer = PACKER
+    for i in range(seq, seq + COST_CHUNK // len(topics)):
+        for topic in topics:
+            now = time.time_ns()
+            body = [1, sid, 7, i, now, now, "realtime", np.asarray(root, "<f4").tobytes(),
+                    np.asarray(rot, "<f4").tobytes(), None]  # fmt: skip
+            s.send(topic + packer.pack(body))
+
+
+def _bare_recv_chunk(s: zmq.Socket[Any]) -> None:
+    # The bare consumer's loop body without its latency bookkeeping.
+    for _ in range(COST_CHUNK):
+        data = s.recv()
+        off = data.index(b"/", 9) + 1
+        body = msgpack.unpackb(memoryview(data)[off:], raw=False)
+        np.frombuffer(body[8], "<f4").reshape(-1, 4)
+
+
+def _lm_send_chunk(pub: Publisher, names: list[str]) -> None:
+    rot = ROT
+    publish = pub.publish_frame
+    for _ in range(COST_CHUNK // len(names)):
+        for name in names:
+            publish(name, rot)
+
+
+def _lm_drain_chunk(sub: LosslessSubscriber) -> None:
+    got = 0
+    while got < COST_CHUNK:
+        events = sub.poll(timeout=2.0, max_messages=COST_CHUNK - got)
+        if not events:
+            raise RuntimeError("cost: frames published in this process never arrived")
+        got += sum(1 for e in events if isinstance(e, Received) and isinstance(e.message, P.Frame))
+
+
+ROT = rotations()
+PACKER = msgpack.Packer(use_bin_type=True)
+
+
+def cost(tmp: Path, rounds: int) -> dict[str, list[float]]:
+    """Per-frame CPU time (us) of each side, bare and livemocap, in interleaved chunks.
+
+    ``rounds`` rounds of :data:`COST_CHUNKS` chunks of :data:`COST_CHUNK` frames per side (and
+    one warm-up round): each round sends its chunks alternately bare and livemocap, waits until
+    they all arrived, then receives them the same way.
+    """
+    clock = time.thread_time
+    ctx: zmq.Context[Any] = zmq.Context()
+    pub_b = ctx.socket(zmq.PUB)
+    pub_b.sndhwm = BIG_HWM
+    pub_b.bind(f"ipc://{tmp}/cost_bare")
+    sub_b = ctx.socket(zmq.SUB)
+    sub_b.rcvhwm = BIG_HWM
+    sub_b.rcvtimeo = 2000
+    sub_b.subscribe(b"lm/frame/")
+    sub_b.connect(f"ipc://{tmp}/cost_bare")
+    pub = Publisher(f"ipc://{tmp}/cost_lm", bind=True, sndhwm=BIG_HWM)
+    sub = LosslessSubscriber(f"ipc://{tmp}/cost_lm", kinds=["frame", "skeleton"], rcvhwm=BIG_HWM)
+    names = [f"s{k}" for k in range(COST_SUBJECTS)]
+    topics = [f"lm/frame/{name}/".encode() for name in names]
+    sid = skeleton().content_id()
+    out: dict[str, list[float]] = {
+        "bare send": [],
+        "bare recv": [],
+        "lm publish": [],
+        "lm drain": [],
+    }
+    try:
+        pub.wait_ready(10)
+        for name in names:
+            pub.publish_skeleton(name, skeleton())
+        # A PUB cannot see its subscriber: send until the first message comes through.
+        deadline = time.monotonic() + 10
+        while not sub_b.poll(100):
+            if time.monotonic() > deadline:
+                raise RuntimeError("cost: the bare subscriber never connected")
+            pub_b.send(topics[0] + b"probe")
+        while sub_b.poll(200):
+            sub_b.recv()
+        sub.poll(timeout=0.5)
+        seq = 0
+        for rnd in range(rounds + 1):  # round 0 warms up and is not kept
+            sends: dict[str, list[float]] = {"bare send": [], "lm publish": []}
+            for k in range(COST_CHUNKS):
+                for side in ("bare", "lm") if k % 2 == 0 else ("lm", "bare"):
+                    t = clock()
+                    if side == "bare":
+                        _bare_send_chunk(pub_b, topics, sid, seq)
+                        seq += COST_CHUNK // len(topics)
+                    else:
+                        _lm_send_chunk(pub, names)
+                    sends["bare send" if side == "bare" else "lm publish"].append(clock() - t)
+            time.sleep(0.5)  # both queues arrive in full
+            recvs: dict[str, list[float]] = {"bare recv": [], "lm drain": []}
+            for k in range(COST_CHUNKS):
+                for side in ("bare", "lm") if k % 2 == 0 else ("lm", "bare"):
+                    t = clock()
+                    if side == "bare":
+                        _bare_recv_chunk(sub_b)
+                    else:
+                        _lm_drain_chunk(sub)
+                    recvs["bare recv" if side == "bare" else "lm drain"].append(clock() - t)
+            if rnd:
+                for key, v in (sends | recvs).items():
+                    out[key].extend(x / COST_CHUNK * 1e6 for x in v)
+        if sub.stats.missing or sub.stats.rejected_total:
+            raise RuntimeError(f"cost: the lossless subscriber lost or refused frames: {sub.stats}")
+    finally:
+        pub.close(linger=0)
+        sub.close()
+        pub_b.close(0)
+        sub_b.close(0)
+        ctx.term()
+    return out
+
+
+def print_cost(c: dict[str, list[float]], rounds: int) -> None:
+    med = {k: float(np.median(v)) for k, v in c.items()}
+    print(f"cost per frame in one process, CPU us of the calling thread ({rounds} x "
+          f"{COST_CHUNKS} interleaved chunks of {COST_CHUNK} frames, {COST_SUBJECTS} subjects, "
+          "median)")  # fmt: skip
+    print(f"  {'side':10} {'bare pyzmq':>11} {'livemocap':>10} {'ratio':>7}")
+    for side, bare, lm in (
+        ("send", "bare send", "lm publish"),
+        ("receive", "bare recv", "lm drain"),
+    ):
+        print(f"  {side:10} {med[bare]:11.2f} {med[lm]:10.2f} {med[lm] / med[bare]:7.2f}")
+    print(
+        "  (send: Publisher.publish_frame vs pack + send; receive: LosslessSubscriber.poll "
+        "vs recv + unpackb + frombuffer)"
+    )
+
+
 # ------------------------------------------------------------------------------- one run
 
 CONFIGS = {
@@ -255,8 +407,20 @@ def main() -> int:
     )
     ap.add_argument("--rounds", type=int, default=2, help="interleaved rounds (default 2)")
     ap.add_argument("--scale", type=float, default=1.0, help="length of every run (default 1)")
+    ap.add_argument(
+        "--only",
+        choices=["cost"],
+        help="run one section only: 'cost' (per-frame cost in one process, a few seconds)",
+    )
     a = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="lmbench"))
+    if a.only == "cost":
+        try:
+            only = cost(tmp, COST_ROUNDS * a.rounds)
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+        print_cost(only, COST_ROUNDS * a.rounds)
+        return 0
     size = len(
         P.encode_frame("s0", "0" * 16, source=1, seq=1, capture_ns=1, publish_ns=1,
                        clock="realtime", root=np.zeros(3), rotations=rotations())
@@ -284,6 +448,7 @@ def main() -> int:
                     lossless=True, subjects=8)  # fmt: skip
         multi_bare = run("bare pyzmq via zmq.proxy (C)", rate=240.0, n=int(240 * secs),
                          tmp=tmp, subjects=8)  # fmt: skip
+        costs = cost(tmp, COST_ROUNDS * a.rounds)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
@@ -298,8 +463,8 @@ def main() -> int:
         print(f"  {c:32} {p50:8.0f} {p99:8.0f} {p50 / b50:10.2f} {p99 / b99:10.2f}")
     print(f"throughput, frames/s received, lossless ({a.rounds} x {n_thr} frames, median)")
     print(f"  {'configuration':32} {'frames/s':>10} {'ratio':>7} {'lost':>6}")
-    for c, v in thr.items():
-        t = float(np.median(v))
+    for c, rates in thr.items():
+        t = float(np.median(rates))
         print(f"  {c:32} {t:10.0f} {t / tb:7.2f} {lost[c]:6d}")
     m_lost = multi["sent"] - multi["got"]
     m50, m99 = pct(multi["lat_us"], 50), pct(multi["lat_us"], 99)
@@ -334,6 +499,8 @@ def main() -> int:
     print(f"  broker throughput >= 0.5x bare: x{tk / tb:.2f} {verdict(tk >= 0.5 * tb)}")
     print(f"  8 x 240 Hz: no loss, p99 < 2 ms: lost {m_lost}, p99 {m99 / 1000:.2f} ms "
           f"{verdict(m_lost == 0 and m99 < 2000)}")  # fmt: skip
+    print()
+    print_cost(costs, COST_ROUNDS * a.rounds)
     return 0
 
 
