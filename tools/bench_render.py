@@ -2,11 +2,13 @@
 
 * ``fk``: posing 8 subjects of the CMU 31-joint skeleton (38 nodes) per displayed frame: the
   renderer's forest FK + palette packing vs the baseline of :class:`livemocap.kinematics.FrameFK`
-  per subject plus per-subject packing.
+  per subject plus per-subject packing; and FK on the GPU (pack the pose texture, the
+  transform-feedback pass, the copy into the palette, a finish) beside the forest FK.
 * ``live``: ``livemocap replay`` sends 01_01.bvh as 8 subjects at 120 Hz on a bound endpoint; the
-  headless renderer draws them at a paced 60 Hz. Per frame: Python-side work (drain the bus,
-  sample poses, FK, palette upload), GL submission, GPU finish, total. Targets: Python-side work
-  under 1 ms and under 10 % of the total frame time.
+  headless renderer draws them at a paced 60 Hz, with FK on the GPU (the default) and on the
+  CPU in alternating blocks of frames. Per frame: Python-side work (drain the bus, sample poses,
+  FK or packing the pose texture, uploads and the GPU FK pass), GL submission, GPU finish,
+  total. Targets: Python-side work under 1 ms and under 10 % of the total frame time.
 * ``skin``: the same bodies (about 10k vertices) drawn static, with LBS and with DQS at 1280x720;
   target skinned >= 0.6x the static frame rate (on llvmpipe the rasterizer is the limit).
 * ``latency``: one 120 Hz subject, the renderer at a paced 60 Hz in ``latest`` mode (and
@@ -40,12 +42,13 @@ from livemocap.formats.bvh import read_bvh  # noqa: E402
 from livemocap.kinematics import FrameFK  # noqa: E402
 from livemocap.render.app import BusFeed, RenderConfig, Renderer  # noqa: E402
 from livemocap.render.bodies import BodyLibrary, mannequin_provider  # noqa: E402
-from livemocap.render.context import HeadlessSurface  # noqa: E402
+from livemocap.render.context import HeadlessSurface, is_software  # noqa: E402
 from livemocap.render.pacing import FramePacer  # noqa: E402
 from livemocap.render.posing import SkinPalette, SubjectFrame, dual_quaternion  # noqa: E402
 from livemocap.render.scene import SceneOptions  # noqa: E402
 
 BVH = ROOT.parent / "shared" / "data" / "bvh" / "01_01.bvh"
+Row = dict[str, float]
 
 
 def best_of(fn: Callable[[], Any], repeat: int, number: int) -> float:
@@ -85,12 +88,34 @@ def bench_fk() -> None:
             wr, wp = fks[i](clip.rotations[f], t)
             image[i * sk.n_joints : (i + 1) * sk.n_joints] = dual_quaternion(wr, wp * 0.05644)
 
-    t_forest = best_of(forest, 5, 200)
-    t_base = best_of(baseline, 5, 200)
+    surface = HeadlessSurface(64, 64, 0)
+    from livemocap.render.scene import Scene
+
+    scene = Scene(surface.ctx)
+    scene.set_layout(pal.n_joints, pal.rows, np.zeros(0, np.int32))
+    scene.upload_palette(pal.image)
+
+    def gpu() -> None:
+        for i, f in enumerate(picks):
+            pal.set_pose(i, clip.rotations[f], clip.translations[f, 0])
+        pal.pack()
+        scene.pose_on_gpu(pal.pose_image, pal.n_joints)
+        surface.ctx.finish()
+
+    try:
+        t_forest = best_of(forest, 5, 200)
+        t_base = best_of(baseline, 5, 200)
+        t_gpu = best_of(gpu, 5, 200)
+    finally:
+        scene.release()
+        surface.close()
     print("fk: 8 subjects x 38 nodes, pose + FK + palette per frame")
-    print(f"  forest FK (renderer)      {t_forest * 1e6:8.1f} us")
-    print(f"  FrameFK per subject       {t_base * 1e6:8.1f} us   (baseline)")
-    print(f"  ratio                     {t_base / t_forest:8.2f}x faster")
+    print(f"  forest FK (renderer, --fk cpu) {t_forest * 1e6:8.1f} us")
+    print(f"  FrameFK per subject            {t_base * 1e6:8.1f} us   (baseline)")
+    print(f"  ratio                          {t_base / t_forest:8.2f}x faster")
+    where = "llvmpipe: the GPU's work runs on the CPU" if is_software(scene.ctx) else "GPU"
+    print(f"  GPU FK (default), with finish  {t_gpu * 1e6:8.1f} us   ({where}); "
+          f"{t_forest / t_gpu:.2f}x the forest FK's speed")  # fmt: skip
 
 
 def start_replay(endpoint: str, subjects: int, speed: float = 1.0) -> subprocess.Popen[bytes]:
@@ -161,6 +186,22 @@ class Loop:
         while time.monotonic() < end:
             self.frame()
 
+    def run_modes(self, seconds: float, modes: tuple[str, ...]) -> dict[str, list[Row]]:
+        """Frames with FK in each of ``modes`` in turn, blocks of 30 frames (the first 3 of a
+        block not counted), ``seconds`` in all; rows per mode."""
+        out: dict[str, list[Row]] = {m: [] for m in modes}
+        end = time.monotonic() + seconds
+        k = 0
+        while time.monotonic() < end:
+            mode = modes[k % len(modes)]
+            k += 1
+            self.renderer.config.fk = mode
+            self.rows = []
+            for _ in range(30):
+                self.frame()
+            out[mode].extend(self.rows[3:])
+        return out
+
     def close(self) -> None:
         self.renderer.close()
         self.surface.close()
@@ -176,24 +217,32 @@ def bench_live(seconds: float, size: tuple[int, int], bodies: bool) -> None:
         loop = Loop(config, ep, None if bodies else BodyLibrary([]))
         try:
             loop.wait(8)
-            loop.run(seconds)
-            rows = loop.rows
+            runs = loop.run_modes(2 * seconds, ("gpu", "cpu"))
             r = loop.renderer
         finally:
             loop.close()
     finally:
         replay.terminate()
         replay.wait(10)
+    what = "mannequins" if bodies else "skeleton overlay only"
+    print(f"live: 8 subjects x 38 nodes at 120 Hz over ipc, {what}, {size[0]}x{size[1]}, "
+          f"paced 60 Hz, {r.palette.n_joints} joints; FK on the GPU and on the CPU "
+          "in turn")  # fmt: skip
+    for mode, rows in runs.items():
+        _live_table(mode, rows, seconds)
+
+
+def _live_table(mode: str, rows: list[Row], seconds: float) -> None:
     python = [x["drain"] + x["pose"] + x["fk"] + x["upload"] for x in rows]
     other = [x["layout"] + x["prepare"] for x in rows]
-    what = "mannequins" if bodies else "skeleton overlay only"
     fps = len(rows) / seconds
-    print(f"live: 8 subjects x 38 nodes at 120 Hz over ipc, {what}, {size[0]}x{size[1]}, "
-          f"paced 60 Hz: {fps:.1f} fps drawn, {r.palette.n_joints} joints")  # fmt: skip
+    fk = "pack pose texture" if mode == "gpu" else "FK (CPU)"
+    upload = "upload + GPU FK pass" if mode == "gpu" else "upload palette"
+    print(f" --fk {mode}: {fps:.1f} fps drawn")
     print(f"  {'part':28s} {'p50 ms':>8s} {'p99 ms':>8s}")
-    for key in ("drain", "pose", "fk", "upload"):
+    for key, label in (("drain", "drain"), ("pose", "pose"), ("fk", fk), ("upload", upload)):
         v = [x[key] for x in rows]
-        print(f"  {key:28s} {pct(v, 50):8.3f} {pct(v, 99):8.3f}")
+        print(f"  {label:28s} {pct(v, 50):8.3f} {pct(v, 99):8.3f}")
     print(f"  {'= Python-side work':28s} {pct(python, 50):8.3f} {pct(python, 99):8.3f}")
     msgs = np.asarray([x["messages"] for x in rows])
     drain = np.asarray([x["drain"] for x in rows])
