@@ -20,6 +20,7 @@ from livemocap.bus import (
     Publisher,
     Received,
     SkeletonMessage,
+    StaleChange,
     Stats,
     fetch_stats,
 )
@@ -268,6 +269,62 @@ def test_rate_reads_the_source_rate_after_a_backlog(ipc_dir: Path) -> None:
         assert st is not None and st.frames == 120
         # Old code: 392 Hz. A busy machine can only stretch the live half (lowering the rate).
         assert 60.0 < st.rate_hz < 135.0, st.rate_hz
+
+
+def test_a_steady_stream_stays_fresh_and_its_rate_and_receive_time_follow(ipc_dir: Path) -> None:
+    """A subject sending at 100 Hz for longer than its rate windows and stale timeout never goes
+    stale, its receive time follows every frame, and it reads about 100 Hz; silent, it goes
+    stale and comes back with its next frame. Both subscribers (they share the frame path)."""
+    ep = f"ipc://{ipc_dir}/direct"
+    sk = make_skeleton(12, seed=5)
+    stale_after = 0.5
+    with (
+        Publisher(ep, bind=True, announce_interval=0) as pub,
+        LatestSubscriber(ep, stale_after=stale_after) as latest,
+        LosslessSubscriber(ep, stale_after=stale_after) as lossless,
+    ):
+        assert pub.wait_ready(10)
+        pub.publish_skeleton("s", sk)
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and not (latest.skeleton("s") and lossless.skeleton("s")):
+            pub.service()  # the second subscription gets the cached skeleton
+            latest.poll(timeout=0.05)
+            lossless.poll(timeout=0.05)
+        went_stale: list[str] = []
+        rot, root = pose(5, 0, 12)
+        start = time.monotonic()
+        for k in range(150):  # 1.5 s: past the early rate estimate and a whole rate window
+            pub.publish_frame("s", rot, root)
+            # Waiting for the frame: a late poll must not read as silence from the producer.
+            up = latest.poll(timeout=0.2)
+            events = lossless.poll(timeout=0.2)
+            went_stale += up.stale + [e.subject for e in events if isinstance(e, StaleChange)]
+            for sub in (latest, lossless):
+                st = sub.subject("s")
+                assert st is not None and st.frames == k + 1, (type(sub).__name__, k)
+                assert time.monotonic_ns() - st.last_received_ns < 0.2e9, (type(sub).__name__, k)
+                if k == 60:  # 0.6 s: the early estimate, before the first 1 s window is over
+                    assert st.rate_hz > 0, type(sub).__name__
+            time.sleep(max(0.0, start + (k + 1) / 100 - time.monotonic()))
+        assert went_stale == []
+        for sub in (latest, lossless):
+            st = sub.subject("s")
+            assert st is not None and not st.stale
+            # A busy machine can only stretch the stream (lowering the rate).
+            assert 50.0 < st.rate_hz < 115.0, (type(sub).__name__, st.rate_hz)
+        time.sleep(stale_after + 0.1)
+        assert latest.poll().stale == ["s"]
+        assert [(e.subject, e.stale) for e in lossless.poll() if isinstance(e, StaleChange)] == [
+            ("s", True)
+        ]
+        pub.publish_frame("s", rot, root)
+        assert latest.poll(timeout=0.5).resumed == ["s"]
+        resumed = [e for e in lossless.poll(timeout=0.5) if isinstance(e, StaleChange)]
+        assert [(e.subject, e.stale) for e in resumed] == [("s", False)]
+        for sub in (latest, lossless):
+            st = sub.subject("s")
+            assert st is not None and not st.stale and st.frames == 151
+            assert sub.stats.missing == 0 and sub.stats.rejected_total == 0
 
 
 def test_conflated_subscriber_decodes_one_message_per_stream_per_poll(
