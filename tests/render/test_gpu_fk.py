@@ -87,9 +87,10 @@ def test_gpu_pass_writes_the_cpu_palette(gl_ctx: Any, cmu: Clip, rng: np.random.
     assert err.max() < 2e-5, f"worst joint {int(err.argmax())}: {err.max():.3g}"
     assert err.max() > 0.0  # float32 on the GPU: the values were computed, not copied
     np.testing.assert_array_equal(g[:, 3:], w[:, 3:])  # static texels untouched
-    # Past the last joint the palette holds zeros, as SkinPalette.image does.
+    # Past the last joint of a one-row palette nothing travels: what was uploaded stays.
+    assert pal.rows == 1
     tail = got.reshape(-1, 4)[n * TEXELS_PER_JOINT :]
-    np.testing.assert_array_equal(tail, want.reshape(-1, 4)[n * TEXELS_PER_JOINT :])
+    np.testing.assert_array_equal(tail, static.reshape(-1, 4)[n * TEXELS_PER_JOINT :])
 
 
 @pytest.mark.data
