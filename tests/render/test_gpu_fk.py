@@ -139,3 +139,39 @@ def test_renderer_draws_the_same_with_fk_on_cpu_or_gpu(gl_ctx: Any, cmu: Clip) -
 def test_fk_mode_is_checked() -> None:
     with pytest.raises(RenderError, match="fk must be gpu or cpu"):
         RenderConfig(fk="tpu").check()
+
+
+@pytest.mark.data
+@pytest.mark.parametrize("fk", ["gpu", "cpu"])
+def test_smooth_mode_blend_of_one_pose_is_that_pose(gl_ctx: Any, cmu: Clip, fk: str) -> None:
+    """The same pose pushed six times: smooth mode blends two of them, which must give that pose
+    on the GPU palette and in the CPU world alike (a fresh palette's second pose buffer once
+    held zeros below the root, which shrank every blended limb)."""
+    r = Renderer(
+        gl_ctx, RenderConfig(width=64, height=48, fk=fk, mode="smooth", delay_ms=20),
+        tube_library(),
+    )  # fmt: skip
+    t = Target(gl_ctx, 64, 48)
+    try:
+        r.set_skeleton("a", cmu.skeleton)
+        t0 = time.monotonic_ns()
+        rot, root = cmu.rotations[500], cmu.translations[500, 0]
+        for k in range(6):
+            r.push_frame("a", rot, root, seq=k, capture_ns=t0 + k * 10_000_000,
+                         clock="monotonic", received_ns=t0 + k * 10_000_000)  # fmt: skip
+        r.wait_bodies()
+        t.frame(r, display_ns=t0 + 45_000_000)
+        pal = r.palette
+        assert pal._blending[0] and 0.0 < pal._alpha[0] < 1.0  # it did blend
+        got_world = pal.positions(0)
+        got_gpu = np.frombuffer(r.scene.palette.read(), np.float32).reshape(-1, 5, 4)
+        ref = SkinPalette(pal.subjects)
+        ref.set_pose(0, rot, root)
+        ref.update()
+        np.testing.assert_allclose(got_world, ref.positions(0), atol=1e-9)
+        n = pal.n_joints
+        want = ref.image.reshape(-1, 5, 4)[:n, :3]
+        assert np.abs(got_gpu[:n, :3] - want).max() < 2e-5
+    finally:
+        t.release()
+        r.close()

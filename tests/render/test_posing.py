@@ -225,9 +225,10 @@ def test_pose_kinds_in_any_order_give_their_own_translations(rng: np.random.Gene
     poses with translations, with a root only, with neither, and blends, in random order, each
     gives exactly the FK of what it said (rest offsets below the root where it said none)."""
     sk = chain(6)
-    pal = SkinPalette([SubjectFrame(sk, scale=0.5), SubjectFrame(sk, scale=2.0)])
     kinds = ["translations", "root", "neither", "blend"]
-    for step in range(60):
+    for step in range(120):
+        if step % 20 == 0:  # a fresh palette now and then: its first poses matter most
+            pal = SkinPalette([SubjectFrame(sk, scale=0.5), SubjectFrame(sk, scale=2.0)])
         kind = kinds[int(rng.integers(len(kinds)))]
         index = int(rng.integers(2))
         rot = quat.normalize(rng.normal(size=(6, 4)))
@@ -243,10 +244,23 @@ def test_pose_kinds_in_any_order_give_their_own_translations(rng: np.random.Gene
             pal.set_pose(index, rot)
             want_t = np.asarray(sk.offsets, dtype=np.float64)
         else:
+            # Either side with or without translations, and with or without a root (a bus
+            # frame's blend is root-only on both sides).
             rot_b = quat.normalize(rng.normal(size=(6, 4)))
-            pal.set_pose_blend(index, (rot, root, None), (rot_b, None, trans), 0.25)
-            ta = np.concatenate([root[None], sk.offsets[1:]])
-            want_t = ta + 0.25 * (trans - ta)
+            root_b = rng.normal(size=3)
+            ends = []
+            for r_, t_ in ((root, trans), (root_b, rng.normal(size=(6, 3)))):
+                side = int(rng.integers(3))
+                if side == 0:
+                    ends.append(((r_, None), np.concatenate([r_[None], sk.offsets[1:]])))
+                elif side == 1:
+                    ends.append(((None, t_), t_))
+                else:
+                    ends.append(((None, None), np.asarray(sk.offsets, dtype=np.float64)))
+            (ra, ta_in), ta = ends[0]
+            (rb, tb_in), tb = ends[1]
+            pal.set_pose_blend(index, (rot, ra, ta_in), (rot_b, rb, tb_in), 0.25)
+            want_t = ta + 0.25 * (tb - ta)
             rot = quat.slerp(rot, rot_b, 0.25)
         pal.update()
         wr, wp = forward_kinematics(sk, rot[None], want_t[None])

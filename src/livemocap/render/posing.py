@@ -360,7 +360,9 @@ class SkinPalette:
             self.rotations[j] = sk.rest_rotations
             rest_t = np.asarray(sk.offsets, dtype=np.float64) * s.scale
             self._rest_translations.append(rest_t)
+            # Both pose buffers start at the rest offsets (what _moved / _moved_b False mean).
             self.translations[j] = rest_t
+            self._translations_b[j] = rest_t
             self.set_bind(i, s.bind_rotations, s.bind_positions)
             self._texels[j, 4, 0] = [style_code(s.slot, end_site=bool(e)) for e in sk.end_site]
             self._texels[j, 4, 1] = np.where(sk.parents < 0, -1, sk.parents + base)
