@@ -1,4 +1,4 @@
-"""Forward kinematics on the GPU (``shaders/fk.frag``) against the float64 CPU palette.
+"""Forward kinematics on the GPU (``shaders/fk.vert``) against the float64 CPU palette.
 
 The palette texture is read back after the GPU pass and compared texel by texel with what
 :meth:`SkinPalette.update` computes on the CPU, for real and synthetic skeletons, Y and Z up, a
@@ -71,7 +71,7 @@ def test_gpu_pass_writes_the_cpu_palette(gl_ctx: Any, cmu: Clip, rng: np.random.
         scene.set_layout(pal.n_joints, pal.rows, np.zeros(0, np.int32))
         static = want.copy()
         static.reshape(-1, TEXELS_PER_JOINT, 4)[:, :3] = np.nan  # only the GPU may fill these
-        scene.upload_palette(static)
+        scene.upload_static(static)
         pal.pack()
         scene.pose_on_gpu(pal.pose_image, pal.n_joints)
         got = np.frombuffer(scene.palette.read(), np.float32).reshape(want.shape)
@@ -87,7 +87,7 @@ def test_gpu_pass_writes_the_cpu_palette(gl_ctx: Any, cmu: Clip, rng: np.random.
     assert err.max() < 2e-5, f"worst joint {int(err.argmax())}: {err.max():.3g}"
     assert err.max() > 0.0  # float32 on the GPU: the values were computed, not copied
     np.testing.assert_array_equal(g[:, 3:], w[:, 3:])  # static texels untouched
-    # Past the last joint of a one-row palette nothing travels: what was uploaded stays.
+    # Past the last joint nothing is written: what was uploaded stays.
     assert pal.rows == 1
     tail = got.reshape(-1, 4)[n * TEXELS_PER_JOINT :]
     np.testing.assert_array_equal(tail, static.reshape(-1, 4)[n * TEXELS_PER_JOINT :])
@@ -103,6 +103,15 @@ def test_cpu_world_on_demand_after_pack(cmu: Clip) -> None:
     np.testing.assert_allclose(packed.world, ref.world, atol=1e-12)
     for i in range(4):  # subject 3 blends: its root lies between the two poses
         np.testing.assert_allclose(packed.root_position(i), packed.positions(i)[0], atol=1e-12)
+    # A pose set after that is what the world then says, read or not in between.
+    for read_between in (False, True):
+        if read_between:
+            packed.world  # noqa: B018
+        f = 1300 + int(read_between)
+        packed.set_pose(0, cmu.rotations[f], cmu.translations[f, 0])
+        ref.set_pose(0, cmu.rotations[f], cmu.translations[f, 0])
+        ref.update()
+        np.testing.assert_allclose(packed.world, ref.world, atol=1e-12)
 
 
 def _draw(ctx: Any, t: Target, fk: str, cmu: Clip) -> np.ndarray:
@@ -172,6 +181,35 @@ def test_smooth_mode_blend_of_one_pose_is_that_pose(gl_ctx: Any, cmu: Clip, fk: 
         n = pal.n_joints
         want = ref.image.reshape(-1, 5, 4)[:n, :3]
         assert np.abs(got_gpu[:n, :3] - want).max() < 2e-5
+    finally:
+        t.release()
+        r.close()
+
+
+@pytest.mark.data
+def test_a_failed_gpu_pass_leaves_the_static_texels(gl_ctx: Any, cmu: Clip) -> None:
+    """A frame drawn with no complete framebuffer bound fails (a GL error the caller sees); the
+    frames after it have their bind positions, styles and parents intact, as with CPU FK."""
+    r = Renderer(gl_ctx, RenderConfig(width=64, height=48), tube_library())
+    t = Target(gl_ctx, 64, 48)
+    try:
+        r.set_skeleton("a", cmu.skeleton)
+        r.push_frame("a", cmu.rotations[500], cmu.translations[500, 0], seq=0,
+                     capture_ns=time.time_ns())  # fmt: skip
+        r.wait_bodies()
+        gl_ctx.detect_framebuffer(0).use()  # a surfaceless context's default: incomplete
+        r.draw((64, 48))
+        assert gl_ctx.error != "GL_NO_ERROR"
+        for k in range(3):
+            r.push_frame("a", cmu.rotations[600 + k], cmu.translations[600 + k, 0], seq=1 + k,
+                         capture_ns=time.time_ns())  # fmt: skip
+            t.frame(r)
+        got = np.frombuffer(r.scene.palette.read(), np.float32).reshape(-1, 5, 4)
+        n = r.palette.n_joints
+        r.palette.update()
+        want = r.palette.image.reshape(-1, 5, 4)
+        np.testing.assert_array_equal(got[:n, 3:], want[:n, 3:])
+        assert np.abs(got[:n, :3] - want[:n, :3]).max() < 2e-5  # and the pose is the newest
     finally:
         t.release()
         r.close()

@@ -4,7 +4,7 @@ Poses are real: frames of ../shared/data/bvh/01_01.bvh (CMU, 38 nodes, "cmu" uni
 5.6 cm). Bodies are the generated mannequin and a bone-tube mesh with 3 influences per vertex.
 The GPU works in the render world (metres, Y up); its output is taken back to skeleton space
 before comparing, within 1e-4 of the skeleton's unit. Every case runs with the palette posed on
-the CPU (float64) and on the GPU (``shaders/fk.frag``, float32): the comparison then covers the
+the CPU (float64) and on the GPU (``shaders/fk.vert``, float32): the comparison then covers the
 GPU's forward kinematics as well.
 """
 
@@ -76,7 +76,7 @@ def _check(
             # Static texels only: texels 0-2 must come from the GPU, not from this upload.
             static = pal.image.copy()
             static.reshape(-1, 5, 4)[:, :3] = np.nan
-            scene.upload_palette(static)
+            scene.upload_static(static)
         for rot, trans in poses:
             pal.set_pose(index, rot, translations=trans)
             if fk == "gpu":

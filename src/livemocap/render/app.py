@@ -642,7 +642,7 @@ class Renderer:
             else:
                 static = (pal, pal.static_version)
                 if self._static_on_gpu != static:
-                    self.scene.upload_palette(pal.image)
+                    self.scene.upload_static(pal.image)
                     self._static_on_gpu = static
                 self.scene.pose_on_gpu(pal.pose_image, pal.n_joints)
         if self._markers_dirty:

@@ -39,8 +39,9 @@ shadows and name tags, is ``S`` applied to its bind position.
 **Where FK runs.** :meth:`SkinPalette.update` poses every joint on the CPU in float64 and fills
 texels 0-2 itself (the reference, and the renderer's ``fk="cpu"``). By default the renderer
 instead packs the local pose into the *pose texture* (:meth:`SkinPalette.pack`, same size and
-indexing as the palette) and the GPU writes texels 0-2 in one pass (``shaders/fk.frag``): each
-joint walks up its chain, so no Python work per joint or per depth is left on the frame:
+indexing as the palette) and the GPU writes each joint's texels in one vertex pass captured
+with transform feedback (``shaders/fk.vert``): each joint walks up its chain, so no Python work
+per joint or per depth is left on the frame:
 
 * texel 0: local rotation (w, x, y, z); texel 1: local translation (xyz, metres), w = parent's
   global index (-1 for a root); written every frame;
@@ -399,6 +400,7 @@ class SkinPalette:
                 offsets (with ``root`` for node 0).
         """
         j = self._slices[index]
+        self._world_current = False
         self._write(j, index, self.rotations, self.translations, self._moved, rotations, root,
                     translations)  # fmt: skip
         if self._blending[index]:
@@ -416,6 +418,7 @@ class SkinPalette:
         :meth:`set_pose`; rotations are slerped and translations lerped at ``alpha`` in [0, 1]
         (at the next :meth:`update`, batched with every other subject's)."""
         j = self._slices[index]
+        self._world_current = False
         self._write(j, index, self.rotations, self.translations, self._moved, *a)
         self._write(j, index, self._rotations_b, self._translations_b, self._moved_b, *b)
         self._alpha[j] = min(1.0, max(0.0, float(alpha)))
@@ -519,8 +522,8 @@ class SkinPalette:
     @property
     def world(self) -> FloatArray:
         """(N, 8) world transforms of every joint (render world, dual quaternions, float64) of
-        the pose last given to :meth:`update` or :meth:`pack`; computed on the CPU on demand
-        after :meth:`pack`."""
+        the pose set so far (what :meth:`update` or :meth:`pack` would use now); computed on
+        the CPU when asked for after :meth:`pack` or a new pose, and kept until the next."""
         if not self._world_current and self.n_joints:
             self._world = self.forest.world(*self._local_pose(), self._root_frames)
             self._world_current = True

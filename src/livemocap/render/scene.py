@@ -403,8 +403,9 @@ class Scene:
         self.palette.filter = (self._mgl.NEAREST, self._mgl.NEAREST)
         self.poses = self.track(self.ctx.texture((PALETTE_WIDTH, rows), 4, dtype="f4"))
         self.poses.filter = (self._mgl.NEAREST, self._mgl.NEAREST)
-        # GPU FK's transform feedback target: the whole palette image, copied into the palette
-        # texture on the GPU (zeros past the last joint, as in SkinPalette.image).
+        # GPU FK's transform feedback target, copied into the palette texture on the GPU; it
+        # holds the whole palette image (upload_static writes it), so a pass that fails leaves
+        # the static texels and what lies past the last joint as they were uploaded.
         self._fk_out = self.track(self.ctx.buffer(bytes(PALETTE_WIDTH * rows * 16)))
         self.palette_rows = rows
 
@@ -440,6 +441,14 @@ class Scene:
             self._allocate_palette(rows)
         self.palette.write(image)
 
+    def upload_static(self, image: F32) -> None:
+        """For GPU FK: write the (rows, PALETTE_WIDTH, 4) float32 palette image (its static
+        texels are what matters; see posing.SkinPalette.static_version) into the palette
+        texture and into the pass's output buffer, which :meth:`pose_on_gpu` then overwrites
+        joint by joint."""
+        self.upload_palette(image)
+        self._fk_out.write(np.ascontiguousarray(image, dtype=np.float32))
+
     def pose_on_gpu(self, pose_image: F32, n_joints: int) -> None:
         """Forward kinematics on the GPU: write the (rows, PALETTE_WIDTH, 4) float32 pose
         texture (``posing.SkinPalette.pack``), pose ``n_joints`` joints from it in one vertex
@@ -447,7 +456,7 @@ class Scene:
         on a software rasterizer runs without rasterizing anything), and copy the result into
         the palette texture on the GPU (only the texels that hold joints: the start of the
         only row, or whole rows). The palette's static texels (3 and 4) must be uploaded
-        already (:meth:`upload_palette`): the pass carries them through."""
+        already (:meth:`upload_static`): the pass carries them through."""
         if pose_image.shape[0] != self.palette_rows:
             raise RenderError(
                 f"pose texture of {pose_image.shape[0]} rows for a palette of {self.palette_rows}"
