@@ -314,6 +314,15 @@ def test_bad_messages_are_refused_with_a_reason() -> None:
     assert _reason(b"lm/frame/a/" + b"\x91" * 5000) in ("msgpack", "schema")  # deep nesting
     assert _reason(_body("frame", "a", [2, *body[1:]])) == "version"
     assert _reason(_body("frame", "a", ["1", *body[1:]])) == "schema"
+    # True and 1.0 compare equal to 1 in Python, but are no protocol version.
+    labels = ("LASI", "RASI")
+    ms = P.encode(P.MarkerSet("a", labels, P.label_set_id(labels, "mm"), "mm", 100.0, "", 1, 0,
+                              "realtime"))  # fmt: skip
+    ms_body = msgpack.unpackb(ms[len(b"lm/markerset/a/") :], raw=False)
+    assert isinstance(P.decode(_body("markerset", "a", ms_body)), P.MarkerSet)
+    for kind, rest in (("frame", body[1:]), ("markerset", ms_body[1:])):
+        for version in (True, 1.0):
+            assert _reason(_body(kind, "a", [version, *rest])) == "schema", (kind, version)
     assert _reason(_body("frame", "a", {"v": 1})) == "schema"
     assert _reason(_body("frame", "a", body[:9])) == "schema"
     assert _reason(b"lm/frame/a/" + b"\xd4\x01\x00") == "msgpack"  # ext type: refused

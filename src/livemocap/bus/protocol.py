@@ -1733,7 +1733,8 @@ def decode(
         # general way below, which decides exactly as this does.
         version, sid, source, seq, tc, tp, clock, root, rot, trans = body
         if (
-            version == PROTOCOL_MAJOR
+            type(version) is int  # True and 1.0 equal 1, and are no version
+            and version == PROTOCOL_MAJOR
             and type(sid) is str
             and len(sid) == 16
             and type(source) is int
@@ -1770,7 +1771,7 @@ def decode(
                 f._trans = trans
                 f.n_joints = n
                 return f
-    if type(body) is not list or not body or body[0] != PROTOCOL_MAJOR:
+    if type(body) is not list or not body or type(body[0]) is not int or body[0] != PROTOCOL_MAJOR:
         _check_envelope(kind, body)
     try:
         if kind == "frame":
