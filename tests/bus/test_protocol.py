@@ -108,6 +108,9 @@ def test_frame_encoder_writes_what_msgpack_writes(n: int, source: int) -> None:
         enc.encode(0, 2**40, 2**40, None, rot, trans[:, :2])
     with pytest.raises(OverflowError):
         enc.encode(2**64, 2**40, 2**40, None, rot)  # msgpack's own refusal, as before
+    bare = P.FrameEncoder("alice", "0123456789abcdef", n, source=source, clock="monotonic")
+    with pytest.raises(P.MessageError, match="no rest root"):
+        bare.encode(0, 2**40, 2**40, None, rot)  # no silent zeros for a forgotten root
 
 
 def test_skeleton_round_trip_is_exact_and_id_checked() -> None:

@@ -832,7 +832,8 @@ class FrameEncoder:
         source: publisher instance id (uint64).
         clock: clock of the timestamps.
         rest_root: (3,) translation of node 0 that :meth:`encode` sends when given no root
-            (the skeleton's rest offset of node 0), in skeleton units.
+            (the skeleton's rest offset of node 0), in skeleton units; None (the default): a
+            root must always be given.
     """
 
     def __init__(
@@ -843,7 +844,7 @@ class FrameEncoder:
         *,
         source: int,
         clock: Clock,
-        rest_root: ArrayLike = (0.0, 0.0, 0.0),
+        rest_root: ArrayLike | None = None,
     ) -> None:
         if not 0 < n_joints <= MAX_JOINTS:
             raise MessageError("length", f"a skeleton has 1-{MAX_JOINTS} nodes, got {n_joints}")
@@ -856,7 +857,7 @@ class FrameEncoder:
         self.clock: Clock = clock
         self._rot_shape = (n_joints, 4)
         self._trans_shape = (n_joints, 3)
-        self._rest_root = _f32(rest_root, (3,), "rest root")
+        self._rest_root = None if rest_root is None else _f32(rest_root, (3,), "rest root")
         # float64 arrays are cast into these (an assignment costs about half of np.asarray's
         # conversion); the bytes are copied out, so reusing them is safe.
         self._rot_buf = np.empty(self._rot_shape, _F4)
@@ -914,8 +915,8 @@ class FrameEncoder:
     ) -> bytes:
         """One frame message (see :func:`encode_frame` for units and shapes).
 
-        ``root`` None sends ``rest_root``. J <= MAX_JOINTS keeps every frame far below the size
-        cap, so no size check is needed.
+        ``root`` None sends ``rest_root`` (an error without one). J <= MAX_JOINTS keeps every
+        frame far below the size cap, so no size check is needed.
         """
         # numpy arrays of float32 or float64 in the right shape (what sources pass) take a
         # shortcut to their float32 bytes; anything else is converted by np.asarray.
@@ -939,6 +940,10 @@ class FrameEncoder:
                 )
             rot_bytes = rot.tobytes()
         if root is None:
+            if self._rest_root is None:
+                raise MessageError(
+                    "length", f"{self.subject!r}: root must be (3,); this encoder has no rest root"
+                )
             root_bytes = self._rest_root
         elif (
             type(root) is np.ndarray
