@@ -138,6 +138,7 @@ class Loop:
         self.feed = BusFeed.connect(endpoint, stale_after=5.0)
         self.pacer = FramePacer(config.fps)
         self.rows: list[dict[str, float]] = []
+        self.fps: dict[str, float] = {}
 
     def wait(self, subjects: int, timeout: float = 30.0) -> None:
         deadline = time.monotonic() + timeout
@@ -188,8 +189,10 @@ class Loop:
 
     def run_modes(self, seconds: float, modes: tuple[str, ...]) -> dict[str, list[Row]]:
         """Frames with FK in each of ``modes`` in turn, blocks of 30 frames (the first 3 of a
-        block not counted), ``seconds`` in all; rows per mode."""
+        block not counted), ``seconds`` in all; rows per mode, and the frame rate of the
+        counted frames in :attr:`fps`."""
         out: dict[str, list[Row]] = {m: [] for m in modes}
+        spent = dict.fromkeys(modes, 0.0)
         end = time.monotonic() + seconds
         k = 0
         while time.monotonic() < end:
@@ -197,9 +200,13 @@ class Loop:
             k += 1
             self.renderer.config.fk = mode
             self.rows = []
-            for _ in range(30):
+            for i in range(30):
+                if i == 3:
+                    t0 = time.monotonic()
                 self.frame()
+            spent[mode] += time.monotonic() - t0
             out[mode].extend(self.rows[3:])
+        self.fps = {m: len(out[m]) / spent[m] if spent[m] else 0.0 for m in modes}
         return out
 
     def close(self) -> None:
@@ -229,13 +236,12 @@ def bench_live(seconds: float, size: tuple[int, int], bodies: bool) -> None:
           f"paced 60 Hz, {r.palette.n_joints} joints; FK on the GPU and on the CPU "
           "in turn")  # fmt: skip
     for mode, rows in runs.items():
-        _live_table(mode, rows, seconds)
+        _live_table(mode, rows, loop.fps[mode])
 
 
-def _live_table(mode: str, rows: list[Row], seconds: float) -> None:
+def _live_table(mode: str, rows: list[Row], fps: float) -> None:
     python = [x["drain"] + x["pose"] + x["fk"] + x["upload"] for x in rows]
     other = [x["layout"] + x["prepare"] for x in rows]
-    fps = len(rows) / seconds
     fk = "pack pose texture" if mode == "gpu" else "FK (CPU)"
     upload = "upload + GPU FK pass" if mode == "gpu" else "upload palette"
     print(f" --fk {mode}: {fps:.1f} fps drawn")
