@@ -93,7 +93,7 @@ def bench_fk() -> None:
 
     scene = Scene(surface.ctx)
     scene.set_layout(pal.n_joints, pal.rows, np.zeros(0, np.int32))
-    scene.upload_palette(pal.image)
+    scene.upload_static(pal.image)
 
     def gpu() -> None:
         for i, f in enumerate(picks):

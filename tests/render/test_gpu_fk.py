@@ -17,6 +17,7 @@ from livemocap.errors import RenderError
 from livemocap.formats.bvh import read_bvh
 from livemocap.model import Clip
 from livemocap.render.app import RenderConfig, Renderer
+from livemocap.render.bodies import BodyLibrary
 from livemocap.render.posing import TEXELS_PER_JOINT, SkinPalette, SubjectFrame, rest_pose
 from livemocap.render.scene import Scene
 from livemocap.synthetic import walk_clip
@@ -210,6 +211,39 @@ def test_a_failed_gpu_pass_leaves_the_static_texels(gl_ctx: Any, cmu: Clip) -> N
         want = r.palette.image.reshape(-1, 5, 4)
         np.testing.assert_array_equal(got[:n, 3:], want[:n, 3:])
         assert np.abs(got[:n, :3] - want[:n, :3]).max() < 2e-5  # and the pose is the newest
+    finally:
+        t.release()
+        r.close()
+
+
+@pytest.mark.data
+def test_two_row_palette_that_shrinks_leaves_nothing_past_its_joints(
+    gl_ctx: Any, cmu: Clip
+) -> None:
+    """A palette of two rows (27 CMU subjects of 38 nodes and a 60-node chain), then the chain
+    replaced by a 5-node one (still two rows): nothing of the old joints stays past the last
+    joint."""
+    r = Renderer(gl_ctx, RenderConfig(width=64, height=48), BodyLibrary([]))
+    t = Target(gl_ctx, 64, 48)
+    try:
+        for k in range(27):
+            r.set_skeleton(f"s{k}", cmu.skeleton)
+            r.push_frame(f"s{k}", cmu.rotations[k * 50], cmu.translations[k * 50, 0], seq=0,
+                         capture_ns=time.time_ns())  # fmt: skip
+        for n, seq in ((60, 0), (5, 1)):
+            sk = chain(n)
+            r.set_skeleton("z", sk)
+            r.push_frame("z", quat.from_euler(np.full((n, 3), 10.0), "ZXY"), seq=seq,
+                         capture_ns=time.time_ns())  # fmt: skip
+            t.frame(r)
+            pal = r.palette
+            assert pal.rows == 2
+            got = np.frombuffer(r.scene.palette.read(), np.float32).reshape(-1, 4)
+            m = pal.n_joints * TEXELS_PER_JOINT
+            assert not got[m:].any(), f"{n}-node chain: texels past the last joint"
+            pal.update()
+            want = pal.image.reshape(-1, 4)[:m]
+            assert np.abs(got[:m] - want).max() < 2e-5
     finally:
         t.release()
         r.close()
