@@ -1,14 +1,16 @@
 """Everything the renderer puts on the GPU, and the passes that draw a frame.
 
-Per frame, the Python side uploads one texture (the joint palette, :mod:`livemocap.render.posing`)
-and issues a fixed number of draw calls; skinning, bone and joint overlays, contact shadows and
+Per frame, the Python side uploads one texture and issues a fixed number of draw calls: with
+FK on the GPU (the default) the pose texture, from which one transform-feedback pass writes the
+joint palette (:meth:`Scene.pose_on_gpu`); with FK on the CPU the palette itself
+(:mod:`livemocap.render.posing`). Skinning, bone and joint overlays, contact shadows and
 name-tag placement all read the palette in their vertex shaders.
 
-Passes, in order: sky gradient (a plain clear on software rasterizers, where a full-screen pass
-costs milliseconds); ground with grid (depth written); contact shadow blobs (MAX into the alpha
-channel); shadow resolve over the same quads (darken by alpha, clear it); bodies (LBS, DQS or
-static);
-markers; skeleton bones and joints (over the bodies); text (name tags, labels, HUD).
+Passes, in order: GPU FK (no rasterization); sky gradient (a plain clear on software
+rasterizers, where a full-screen pass costs milliseconds); ground with grid (depth written);
+contact shadow blobs (MAX into the alpha channel); shadow resolve over the same quads (darken by
+alpha, clear it); bodies (LBS, DQS or static); markers; skeleton bones and joints (over the
+bodies); text (name tags, labels, HUD).
 """
 
 from __future__ import annotations
