@@ -4,8 +4,9 @@
 and poses (:meth:`Renderer.push_frame`: local joint rotations, root translation, capture time),
 plus marker sets and marker frames. :class:`BusFeed` feeds it from the bus's latest-per-subject
 subscriber; tests feed it directly. Each displayed frame, :meth:`Renderer.draw` samples every
-subject's pose (``latest`` or ``smooth``, :mod:`livemocap.render.pacing`), poses all subjects in
-one vectorized FK pass, uploads the joint palette and draws (:mod:`livemocap.render.scene`);
+subject's pose (``latest`` or ``smooth``, :mod:`livemocap.render.pacing`), poses all subjects at
+once (FK in one GPU pass, or in one vectorized numpy pass with ``fk="cpu"``), and draws
+(:mod:`livemocap.render.scene`);
 :meth:`Renderer.presented` then records capture-to-display latency.
 
 :func:`run` is the loop behind ``livemocap render``: window or headless, frame pacing, PNG output.
