@@ -762,6 +762,28 @@ def _f32(a: ArrayLike, shape: tuple[int, ...], what: str) -> bytes:
     return arr.tobytes()
 
 
+_ROOT_SHAPE = (3,)
+
+
+def _f32_into(a: ArrayLike, shape: tuple[int, ...], buf: F32, subject: str, what: str) -> bytes:
+    """Little-endian float32 bytes of ``a``, which must have ``shape`` (``buf``'s).
+
+    numpy float32 or float64 arrays of that shape (what sources pass) take a shortcut: float64
+    is cast into ``buf``, about half the cost of np.asarray's conversion (the bytes are copied
+    out, so reusing it is safe); anything else is converted by np.asarray.
+    """
+    if type(a) is np.ndarray and a.shape == shape:
+        if a.dtype is _F4:
+            return a.tobytes()
+        if a.dtype is _F8:
+            buf[...] = a
+            return buf.tobytes()
+    arr = np.asarray(a, dtype=_F4, order="C")
+    if arr.shape != shape:
+        raise MessageError("length", f"{subject!r}: {what} must be {shape}, got {arr.shape}")
+    return arr.tobytes()
+
+
 def _check_clock(clock: str) -> None:
     if clock not in CLOCKS:
         raise MessageError("schema", f"clock must be one of {CLOCKS}, got {clock!r}")
@@ -858,8 +880,7 @@ class FrameEncoder:
         self._rot_shape = (n_joints, 4)
         self._trans_shape = (n_joints, 3)
         self._rest_root = None if rest_root is None else _f32(rest_root, (3,), "rest root")
-        # float64 arrays are cast into these (an assignment costs about half of np.asarray's
-        # conversion); the bytes are copied out, so reusing them is safe.
+        # float64 rotations and roots are cast into these (see _f32_into).
         self._rot_buf = np.empty(self._rot_shape, _F4)
         self._root_buf = np.empty(3, _F4)
         self._packer = msgpack.Packer(use_bin_type=True, datetime=False)
@@ -918,49 +939,15 @@ class FrameEncoder:
         ``root`` None sends ``rest_root`` (an error without one). J <= MAX_JOINTS keeps every
         frame far below the size cap, so no size check is needed.
         """
-        # numpy arrays of float32 or float64 in the right shape (what sources pass) take a
-        # shortcut to their float32 bytes; anything else is converted by np.asarray.
-        if (
-            type(rotations) is np.ndarray
-            and rotations.shape == self._rot_shape
-            and (rotations.dtype is _F4 or rotations.dtype is _F8)
-        ):
-            if rotations.dtype is _F4:
-                rot_bytes = rotations.tobytes()
-            else:
-                buf = self._rot_buf
-                buf[...] = rotations
-                rot_bytes = buf.tobytes()
-        else:
-            rot = np.asarray(rotations, dtype=_F4, order="C")
-            if rot.shape != self._rot_shape:
-                raise MessageError(
-                    "length",
-                    f"{self.subject!r}: rotations must be {self._rot_shape}, got {rot.shape}",
-                )
-            rot_bytes = rot.tobytes()
+        rot_bytes = _f32_into(rotations, self._rot_shape, self._rot_buf, self.subject, "rotations")
         if root is None:
             if self._rest_root is None:
                 raise MessageError(
                     "length", f"{self.subject!r}: root must be (3,); this encoder has no rest root"
                 )
             root_bytes = self._rest_root
-        elif (
-            type(root) is np.ndarray
-            and root.shape == (3,)
-            and (root.dtype is _F4 or root.dtype is _F8)
-        ):
-            if root.dtype is _F4:
-                root_bytes = root.tobytes()
-            else:
-                rbuf = self._root_buf
-                rbuf[...] = root
-                root_bytes = rbuf.tobytes()
         else:
-            rt = np.asarray(root, dtype=_F4)
-            if rt.shape != (3,):
-                raise MessageError("length", f"{self.subject!r}: root must be (3,), got {rt.shape}")
-            root_bytes = rt.tobytes()
+            root_bytes = _f32_into(root, _ROOT_SHAPE, self._root_buf, self.subject, "root")
         trans = None
         if translations is not None:
             trans = _f32(translations, self._trans_shape, "translations")
@@ -1216,7 +1203,6 @@ _UNPACK_ERRORS = (ValueError, TypeError, msgpack.UnpackException)
 # Messages up to this size are split into topic parts and a body copy (cheaper than a view);
 # larger ones only have their head split and their body viewed.
 _SPLIT_BYTES = 4096
-_new = object.__new__
 
 
 def _schema(detail: str) -> MessageError:
@@ -1732,50 +1718,6 @@ def decode(
         raise MessageError(
             "msgpack", f"{kind} body is not one valid msgpack value ({exc})"
         ) from None
-    if kind == "frame" and type(body) is list and len(body) == 10:
-        # The hot path: a well-formed 1.0 frame in one combined test, built here without a
-        # call. Anything else (an error to explain, a newer minor's extra fields) goes the
-        # general way below, which decides exactly as this does.
-        version, sid, source, seq, tc, tp, clock, root, rot, trans = body
-        if (
-            type(version) is int  # True and 1.0 equal 1, and are no version
-            and version == PROTOCOL_MAJOR
-            and type(sid) is str
-            and len(sid) == 16
-            and type(source) is int
-            and source >= 0
-            and type(seq) is int
-            and seq >= 0
-            and type(tc) is int
-            and _I64_MIN <= tc <= _I64_MAX
-            and type(tp) is int
-            and _I64_MIN <= tp <= _I64_MAX
-            and (clock == "realtime" or clock == "monotonic")
-            and type(root) is bytes
-            and len(root) == 12
-            and type(rot) is bytes
-        ):
-            nbytes = len(rot)
-            n = nbytes >> 4
-            if (
-                not nbytes & 15
-                and 0 < n <= limits.max_joints
-                and (trans is None or (type(trans) is bytes and len(trans) == 12 * n))
-            ):
-                f = _new(Frame)
-                f.subject = subject
-                f.skeleton_id = sid
-                f.source = source
-                f.seq = seq
-                f.capture_ns = tc
-                f.publish_ns = tp
-                f.clock = clock
-                f.received_ns = 0
-                f._root = root
-                f._rot = rot
-                f._trans = trans
-                f.n_joints = n
-                return f
     if type(body) is not list or not body or type(body[0]) is not int or body[0] != PROTOCOL_MAJOR:
         _check_envelope(kind, body)
     try:
