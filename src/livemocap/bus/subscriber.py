@@ -572,9 +572,7 @@ class _Subscriber:
                 self._reject(exc)
             return
         if type(msg) is Frame:
-            # The hot path: everything a frame needs, with as few calls as possible. The common
-            # case of _on_frame and _fresh is written out here (the next frame of a live
-            # subject, its skeleton known, inside a rate window); anything else calls them.
+            # The hot path: everything a frame needs, with as few calls as possible.
             msg.received_ns = rx_rt if msg.clock == "realtime" else rx_rt + mono_offset
             st = self._subjects.get(msg.subject) or self._state(msg.subject)
             if st is None:
@@ -583,24 +581,7 @@ class _Subscriber:
                 st._frame_next += 1
             else:
                 self._sequence(st, msg)
-            now = rx_rt + mono_offset
-            sk = st.skeleton
-            if sk is None or sk.skeleton_id != msg.skeleton_id or msg.n_joints != st._n_joints:
-                self._on_frame(st, msg, data, now)
-                return
-            st.frames += 1
-            start = st._window_start
-            if (
-                start
-                and not st.stale
-                and now - start < (1_000_000_000 if st.rate_hz else 200_000_000)
-            ):
-                if now > st.last_received_ns:
-                    st.last_received_ns = now
-                st._window_count += 1
-            else:
-                self._fresh(st, now, msg)
-            self._deliver_frame(st, msg, data)
+            self._on_frame(st, msg, data, rx_rt + mono_offset)
             return
         if type(msg) is Markers:
             msg.received_ns = rx_rt if msg.clock == "realtime" else rx_rt + mono_offset
