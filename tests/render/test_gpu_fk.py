@@ -88,8 +88,7 @@ def test_gpu_pass_writes_the_cpu_palette(gl_ctx: Any, cmu: Clip, rng: np.random.
     assert err.max() < 2e-5, f"worst joint {int(err.argmax())}: {err.max():.3g}"
     assert err.max() > 0.0  # float32 on the GPU: the values were computed, not copied
     np.testing.assert_array_equal(g[:, 3:], w[:, 3:])  # static texels untouched
-    # Past the last joint nothing is written: what was uploaded stays.
-    assert pal.rows == 1
+    # Past the last joint the palette keeps what was uploaded.
     tail = got.reshape(-1, 4)[n * TEXELS_PER_JOINT :]
     np.testing.assert_array_equal(tail, static.reshape(-1, 4)[n * TEXELS_PER_JOINT :])
 

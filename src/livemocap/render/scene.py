@@ -25,7 +25,7 @@ from numpy.typing import ArrayLike, NDArray
 from livemocap.errors import RenderError
 from livemocap.render.camera import OrbitCamera
 from livemocap.render.font import glyph_atlas
-from livemocap.render.posing import PALETTE_WIDTH, TEXELS_PER_JOINT
+from livemocap.render.posing import PALETTE_WIDTH
 from livemocap.render.text import INSTANCE_FLOATS
 
 __all__ = [
@@ -456,25 +456,20 @@ class Scene:
         texture (``posing.SkinPalette.pack``), pose ``n_joints`` joints from it in one vertex
         pass captured with transform feedback (``shaders/fk.vert``: a vertex per joint, which
         on a software rasterizer runs without rasterizing anything), and copy the result into
-        the palette texture on the GPU (only the texels that hold joints: the start of the
-        only row, or whole rows). The palette's static texels (3 and 4) must be uploaded
-        already (:meth:`upload_static`): the pass carries them through."""
+        the palette texture on the GPU. The palette's static texels (3 and 4) must be uploaded
+        already (:meth:`upload_static`): the pass carries them through, and what lies past the
+        last joint is copied back as uploaded."""
         if pose_image.shape[0] != self.palette_rows:
             raise RenderError(
                 f"pose texture of {pose_image.shape[0]} rows for a palette of {self.palette_rows}"
             )
         if n_joints <= 0:
             return
-        # Only the texels that hold joints travel: full rows, or the start of the only row.
-        texels = n_joints * TEXELS_PER_JOINT
-        rows = -(-texels // PALETTE_WIDTH)
-        width = PALETTE_WIDTH if rows > 1 else texels
-        used = pose_image[:rows] if rows > 1 else pose_image[0, :width]
-        self.poses.write(used, viewport=(0, 0, width, rows))
+        self.poses.write(pose_image)
         self.poses.use(location=_UNIT_POSES)
         self.palette.use(location=_UNIT_PALETTE)
         self._empty["fk"].transform(self._fk_out, mode=self._mgl.POINTS, vertices=int(n_joints))
-        self.palette.write(self._fk_out, viewport=(0, 0, width, rows))
+        self.palette.write(self._fk_out)
 
     def upload_markers(self, texels: F32, groups: list[tuple[int, int]]) -> None:
         """Write (M, 4) float32 marker texels (render-world x, y, z, colour slot; NaN hides one);
