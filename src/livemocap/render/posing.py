@@ -366,8 +366,9 @@ class SkinPalette:
             self._translations_b[j] = rest_t
             self.set_bind(i, s.bind_rotations, s.bind_positions)
             self._texels[j, 4, 0] = [style_code(s.slot, end_site=bool(e)) for e in sk.end_site]
-            self._texels[j, 4, 1] = np.where(sk.parents < 0, -1, sk.parents + base)
-            self._pose_texels[j, 1, 3] = np.where(sk.parents < 0, -1, sk.parents + base)
+            parents = np.where(sk.parents < 0, -1, sk.parents + base)  # global indices
+            self._texels[j, 4, 1] = parents
+            self._pose_texels[j, 1, 3] = parents
             self._pose_texels[j, 4] = s.up
         roots = self.forest.order[: self.forest.n_roots]
         self._root_frames = np.zeros((len(roots), 8))
@@ -500,8 +501,7 @@ class SkinPalette:
         """Pose every subject on the CPU (float64) and fill every texel of :attr:`image`."""
         if self.n_joints == 0:
             return
-        world = self._world = self.forest.world(*self._local_pose(), self._root_frames)
-        self._world_current = True
+        world = self.world
         skin = np.matmul(world[:, None, :], self._unbind).reshape(-1, 8)
         texels = self._texels
         texels[:, :2] = skin.reshape(-1, 2, 4)
@@ -509,21 +509,20 @@ class SkinPalette:
 
     def pack(self) -> None:
         """Write the local pose into :attr:`pose_image` for FK on the GPU (two array writes;
-        :attr:`image`'s texels 0-2 are left to the GPU). :attr:`world` is then computed only
-        when asked for."""
+        :attr:`image`'s texels 0-2 are left to the GPU, and :attr:`world` is computed only when
+        asked for)."""
         if self.n_joints == 0:
             return
         rot, trans = self._local_pose()
         pt = self._pose_texels
         pt[:, 0] = rot
         pt[:, 1, :3] = trans
-        self._world_current = False
 
     @property
     def world(self) -> FloatArray:
         """(N, 8) world transforms of every joint (render world, dual quaternions, float64) of
         the pose set so far (what :meth:`update` or :meth:`pack` would use now); computed on
-        the CPU when asked for after :meth:`pack` or a new pose, and kept until the next."""
+        the CPU when first asked for after a new pose, and kept until the next."""
         if not self._world_current and self.n_joints:
             self._world = self.forest.world(*self._local_pose(), self._root_frames)
             self._world_current = True
