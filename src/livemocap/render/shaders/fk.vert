@@ -8,35 +8,26 @@
 // Each joint walks its chain up to the root, composing W = W_parent * L on the left as it
 // goes; a chain is at most MAX_DEPTH nodes (the bus allows 1024 per skeleton). Texels 3 and 4
 // (bind position; style and parent) are static: they pass through from the palette.
+#include "palette.glsl"
 
 uniform sampler2D u_poses;
-uniform sampler2D u_palette;
 out vec4 o_skin_real;
 out vec4 o_skin_dual;
 out vec4 o_skin_translation;
 out vec4 o_bind;
 out vec4 o_style;
 
-const int TEXELS_PER_JOINT = 5;
 const int MAX_DEPTH = 1024;
 
-// Joint g's texel k lies in row g / 1024, column 5 (g % 1024) + k: shifts, not divisions.
-vec4 pose_texel(int g, int k) {
-    return texelFetch(u_poses, ivec2((g & 1023) * TEXELS_PER_JOINT + k, g >> 10), 0);
-}
-
-vec4 static_texel(int g, int k) {
-    return texelFetch(u_palette, ivec2((g & 1023) * TEXELS_PER_JOINT + k, g >> 10), 0);
+// The pose texture is laid out as the palette (palette_texel).
+vec4 pose_texel(int joint, int k) {
+    int t = joint * TEXELS_PER_JOINT + k;
+    return texelFetch(u_poses, ivec2(t % PALETTE_WIDTH, t / PALETTE_WIDTH), 0);
 }
 
 // Hamilton product of quaternions stored w, x, y, z in .xyzw.
 vec4 quat_mul(vec4 a, vec4 b) {
     return vec4(a.x * b.x - dot(a.yzw, b.yzw), a.x * b.yzw + b.x * a.yzw + cross(a.yzw, b.yzw));
-}
-
-vec3 quat_rotate(vec4 q, vec3 v) {
-    vec3 c = 2.0 * cross(q.yzw, v);
-    return v + q.x * c + cross(q.yzw, c);
 }
 
 void main() {
@@ -62,6 +53,6 @@ void main() {
     o_skin_real = r;
     o_skin_dual = 0.5 * quat_mul(vec4(0.0, ts), r);
     o_skin_translation = vec4(ts, 0.0);
-    o_bind = static_texel(g, 3);
-    o_style = static_texel(g, 4);
+    o_bind = palette_texel(g, 3);
+    o_style = palette_texel(g, 4);
 }
